@@ -1,0 +1,3 @@
+"""mjxrl environments; importing this package registers them."""
+
+from mjxrl.envs import cheetah, point_mass  # noqa: F401

@@ -1,0 +1,107 @@
+"""``CheetahRun``: the DM Control cheetah, run task.
+
+Model: ``cheetah.xml`` from the installed dm_control suite, compiled unchanged except
+for the solver iteration limits (config fields; the suite uses MuJoCo's defaults,
+Newton 100/50, which are also our defaults so the task matches the suite).
+
+Task (as ``dm_control.suite.cheetah.run``):
+  * control timestep 0.01 s = 1 physics step; 1000 steps (10 s), truncation only.
+  * observation ``state`` (17): ``qpos[1:]`` (8, root x dropped), ``qvel`` (9).
+  * reward ``tolerance(speed, bounds=(10, inf), margin=10, value_at_margin=0,
+    sigmoid='linear')`` where speed is the torso subtree's linear x velocity, read
+    after the step (dm_control's legacy step keeps derived fields current).
+  * reset: limited joints uniform in their ranges, then ``settle_steps`` (200)
+    zero-control steps, time reset to 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from mjxrl import core, physics, rewards
+from mjxrl.envs import dm_suite
+
+RUN_SPEED = 10.0
+
+
+@dataclasses.dataclass(frozen=True)
+class CheetahConfig(core.EnvConfig):
+    """CheetahRun settings."""
+
+    episode_length: int = 1000
+    settle_steps: int = 200
+
+    def validate(self) -> None:
+        super().validate()
+        if self.settle_steps < 0:
+            raise ValueError(f"settle_steps must be >= 0, got {self.settle_steps}")
+
+
+class CheetahRun(core.Env):
+    """Run forward as fast as possible (reward saturates at 10 m/s)."""
+
+    def __init__(self, config: CheetahConfig):
+        self.config = config
+        spec = dm_suite.load_suite_spec("cheetah.xml")
+        dm_suite.set_solver(spec, config.solver_iterations, config.ls_iterations)
+        mj_model = spec.compile()
+        self.physics = physics.load(mj_model, n_substeps=1, impl=config.impl)
+        limited = mj_model.jnt_limited.astype(bool)
+        self._limited = jnp.asarray(limited)
+        self._lower = jnp.asarray(mj_model.jnt_range[:, 0])
+        self._upper = jnp.asarray(mj_model.jnt_range[:, 1])
+
+    @property
+    def action_size(self) -> int:
+        return self.physics.mj_model.nu
+
+    def _obs(self, data) -> core.Obs:
+        return {"state": jnp.concatenate([data.qpos[1:], data.qvel])}
+
+    def _reward(self, data) -> jax.Array:
+        speed = data.sensordata[0]
+        return rewards.tolerance(
+            speed, bounds=(RUN_SPEED, float("inf")), margin=RUN_SPEED, value_at_margin=0.0, sigmoid="linear"
+        )
+
+    def _reset(self, key: jax.Array) -> core.EnvState:
+        key, sub = jax.random.split(key)
+        sample = jax.random.uniform(sub, self._lower.shape, minval=self._lower, maxval=self._upper)
+        qpos = jnp.where(self._limited, sample, 0.0)
+        data = physics.reset_data(self.physics, qpos)
+        zero = jnp.zeros(self.action_size)
+
+        def settle(d, _):
+            return physics.step(self.physics, d, zero), None
+
+        data, _ = jax.lax.scan(settle, data, None, length=self.config.settle_steps)
+        data = data.replace(time=jnp.zeros_like(data.time))
+        return self.from_data(data, key)
+
+    def from_data(self, data, key: jax.Array) -> core.EnvState:
+        """An episode start at a given physics state (exact resets, parity tests)."""
+        return core.EnvState(
+            data=data,
+            obs=self._obs(data),
+            reward=jnp.zeros(()),
+            terminated=jnp.zeros((), bool),
+            truncated=jnp.zeros((), bool),
+            t=jnp.zeros((), jnp.int32),
+            key=key,
+            metrics={"speed": data.sensordata[0]},
+        )
+
+    def _step(self, state: core.EnvState, action: jax.Array) -> core.EnvState:
+        data = physics.step(self.physics, state.data, action)
+        return state.replace(
+            data=data,
+            obs=self._obs(data),
+            reward=self._reward(data),
+            metrics={"speed": data.sensordata[0]},
+        )
+
+
+core.register("CheetahRun", CheetahRun, CheetahConfig)

@@ -1,0 +1,28 @@
+"""Loading DM Control suite models from the installed dm_control package."""
+
+from __future__ import annotations
+
+import importlib.util
+import pathlib
+
+import mujoco
+
+
+def suite_dir() -> pathlib.Path:
+    """Folder of the installed ``dm_control.suite`` (found without importing dm_control,
+    whose import initialises an OpenGL backend)."""
+    spec = importlib.util.find_spec("dm_control")
+    if spec is None or not spec.submodule_search_locations:
+        raise ImportError("dm_control is not installed; `pip install dm-control` (a core dependency of mjxrl)")
+    return pathlib.Path(list(spec.submodule_search_locations)[0]) / "suite"
+
+
+def load_suite_spec(xml_name: str) -> mujoco.MjSpec:
+    """The suite's MJCF (includes resolved from the package) as an editable ``MjSpec``."""
+    return mujoco.MjSpec.from_file(str(suite_dir() / xml_name))
+
+
+def set_solver(spec: mujoco.MjSpec, iterations: int, ls_iterations: int) -> None:
+    """Solver iteration limits (they dominate MJX step time)."""
+    spec.option.iterations = iterations
+    spec.option.ls_iterations = ls_iterations

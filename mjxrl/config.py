@@ -1,0 +1,87 @@
+"""Typed, validated configs: frozen dataclasses, overrides checked against their fields."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+def field_names(cls_or_obj: Any) -> list[str]:
+    """Names of a dataclass's fields, in declaration order."""
+    return [f.name for f in dataclasses.fields(cls_or_obj)]
+
+
+def _coerce(value: Any, annotation: Any, name: str) -> Any:
+    """Coerce a (possibly string) value to a field's annotated type."""
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin is typing.Literal:
+        if value not in args:
+            raise ValueError(f"bad value {value!r} for {name}; valid: {', '.join(map(repr, args))}")
+        return value
+    if origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
+        if value is None or value == "None":
+            if type(None) in args:
+                return None
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, name)
+            except (ValueError, TypeError):
+                continue
+        raise ValueError(f"bad value {value!r} for {name}: expected {annotation}")
+    if origin in (tuple, list):
+        if isinstance(value, str):
+            value = json.loads(value if value.startswith("[") else f"[{value}]")
+        inner = args[0] if args else Any
+        seq = [_coerce(v, inner, name) for v in value]
+        return tuple(seq) if origin is tuple else seq
+    if annotation is bool:
+        if isinstance(value, str):
+            low = value.lower()
+            if low in ("1", "true", "yes", "on"):
+                return True
+            if low in ("0", "false", "no", "off"):
+                return False
+            raise ValueError(f"bad value {value!r} for {name}: expected a bool")
+        return bool(value)
+    if annotation is int:
+        if isinstance(value, float) and not value.is_integer():
+            raise ValueError(f"bad value {value!r} for {name}: expected an int")
+        return int(float(value)) if isinstance(value, str) else int(value)
+    if annotation is float:
+        return float(value)
+    if annotation is str:
+        return str(value)
+    return value
+
+
+def replace(config: T, overrides: dict[str, Any] | None = None, *, what: str = "config") -> T:
+    """``dataclasses.replace`` that rejects unknown keys (listing valid ones) and coerces types.
+
+    Raises:
+      ValueError: for an unknown key or a value that does not fit the field's type.
+    """
+    if not overrides:
+        return config
+    hints = typing.get_type_hints(type(config))
+    valid = field_names(config)
+    unknown = sorted(set(overrides) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown {what} key(s) {', '.join(unknown)}; valid: {', '.join(valid)}")
+    coerced = {k: _coerce(v, hints[k], f"{what}.{k}") for k, v in overrides.items()}
+    new = dataclasses.replace(config, **coerced)
+    validate = getattr(new, "validate", None)
+    if validate is not None:
+        validate()
+    return new
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """A JSON-friendly dict of a (nested) dataclass."""
+    return dataclasses.asdict(config)

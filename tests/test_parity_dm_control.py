@@ -1,0 +1,82 @@
+"""Parity of our MJX tasks with dm_control's suite from matched physics states.
+
+Tolerance: MJX runs in float32 and MuJoCo in float64; both use the same Newton solver
+limits, so per-step differences are float32 round-off (~1e-6 relative) that contact
+events amplify over the horizon. We compare 120 steps from several random states and
+allow 2e-2 absolute on observations (velocities are O(10)) and 1e-2 on rewards
+(in [0, 1]); measured maxima are printed by the test on failure.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mjxrl
+from mjxrl import physics
+
+STEPS = 120
+
+
+def _dm_rollout(domain, task, qpos, qvel, actions):
+    from dm_control import suite
+
+    env = suite.load(domain, task, task_kwargs={"random": 0})
+    env.reset()
+    with env.physics.reset_context():
+        env.physics.data.qpos[:] = qpos
+        env.physics.data.qvel[:] = qvel
+    obs, rew = [], []
+    for a in actions:
+        ts = env.step(a)
+        obs.append(np.concatenate([np.atleast_1d(v) for v in ts.observation.values()]))
+        rew.append(ts.reward)
+    return np.stack(obs), np.asarray(rew)
+
+
+def _our_rollout(env, qpos, qvel, actions):
+    def run(qpos, qvel, actions):
+        state = env.from_data(physics.reset_data(env.physics, qpos, qvel), jax.random.key(0))
+
+        def body(s, a):
+            s = env.step(s, a)
+            return s, (s.obs["state"], s.reward)
+
+        _, out = jax.lax.scan(body, state, actions)
+        return out
+
+    obs, rew = jax.jit(run)(jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(actions))
+    return np.asarray(obs), np.asarray(rew)
+
+
+def _random_states(env, n, rng):
+    m = env.physics.mj_model
+    states = []
+    for _ in range(n):
+        qpos = np.zeros(m.nq)
+        lim = m.jnt_limited.astype(bool)
+        qpos[lim] = rng.uniform(m.jnt_range[lim, 0], m.jnt_range[lim, 1])
+        qvel = rng.normal(0.0, 1.0, m.nv)
+        states.append((qpos, qvel))
+    return states
+
+
+@pytest.mark.parametrize(
+    "env_id,domain,task,obs_tol,rew_tol",
+    [("CheetahRun", "cheetah", "run", 2e-2, 1e-2), ("PointMassEasy", "point_mass", "easy", 1e-4, 1e-4)],
+)
+def test_parity_with_dm_control(env_id, domain, task, obs_tol, rew_tol):
+    env = mjxrl.make(env_id)
+    rng = np.random.default_rng(1)
+    for qpos, qvel in _random_states(env, 3, rng):
+        actions = rng.uniform(-1, 1, (STEPS, env.action_size)).astype(np.float32)
+        dm_obs, dm_rew = _dm_rollout(domain, task, qpos, qvel, actions)
+        our_obs, our_rew = _our_rollout(env, qpos, qvel, actions)
+        obs_err = np.abs(dm_obs - our_obs).max()
+        rew_err = np.abs(dm_rew - our_rew).max()
+        assert obs_err < obs_tol, f"{env_id}: max obs error {obs_err:.3g}"
+        assert rew_err < rew_tol, f"{env_id}: max reward error {rew_err:.3g}"
+        # the rollout must actually move and earn varying rewards, or the check is vacuous
+        assert np.ptp(dm_obs[:, 0]) > 1e-3
