@@ -1,0 +1,95 @@
+"""Run logging: ``metrics.csv``, TensorBoard event files and the ``curve.png`` plot."""
+
+from __future__ import annotations
+
+import csv
+import math
+import pathlib
+from typing import Any
+
+LEAD = ["seed", "iteration", "env_steps", "wall_s", "steps_per_s", "episode_return", "episode_length"]
+
+
+class RunLogger:
+    """Appends per-chunk rows to ``metrics.csv`` and TensorBoard under ``tb/``.
+
+    On resume, rows after the restored iteration (written after the last checkpoint by
+    a run that was killed) are dropped so the CSV matches the restored state.
+    """
+
+    def __init__(self, out: pathlib.Path, keep_until_iteration: int = 0):
+        self.path = out / "metrics.csv"
+        self.rows: list[dict[str, Any]] = []
+        if keep_until_iteration and self.path.exists():
+            with self.path.open() as f:
+                self.rows = [r for r in csv.DictReader(f) if int(float(r["iteration"])) <= keep_until_iteration]
+        elif self.path.exists():
+            self.path.unlink()
+        self._rewrite()
+        self._tb = None
+        try:
+            from tensorboardX import SummaryWriter
+
+            self._tb = SummaryWriter(str(out / "tb"))
+        except ImportError:  # pragma: no cover - tensorboardx is a core dependency
+            pass
+
+    def _fields(self) -> list[str]:
+        keys: list[str] = []
+        for r in self.rows:
+            keys.extend(k for k in r if k not in keys)
+        return [k for k in LEAD if k in keys] + sorted(k for k in keys if k not in LEAD)
+
+    def _rewrite(self) -> None:
+        tmp = self.path.with_suffix(".csv.tmp")
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self._fields(), restval="")
+            w.writeheader()
+            w.writerows(self.rows)
+        tmp.replace(self.path)
+
+    def log(self, rows: list[dict[str, Any]]) -> None:
+        """Record one chunk's rows (one per seed)."""
+        self.rows.extend(rows)
+        self._rewrite()
+        if self._tb is not None:
+            for r in rows:
+                step = int(r["env_steps"])
+                for k, v in r.items():
+                    if k in ("seed", "env_steps") or not isinstance(v, (int, float)) or math.isnan(v):
+                        continue
+                    self._tb.add_scalar(f"seed{r['seed']}/{k}", v, step)
+            self._tb.flush()
+
+    def close(self) -> None:
+        """Flush and close the TensorBoard writer."""
+        if self._tb is not None:
+            self._tb.close()
+
+
+def plot_curve(csv_path: pathlib.Path, png_path: pathlib.Path, title: str = "") -> None:
+    """Plot episode return (and eval return) against env steps, one line per seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with pathlib.Path(csv_path).open() as f:
+        rows = list(csv.DictReader(f))
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for seed in sorted({r["seed"] for r in rows}):
+        pts = [(float(r["env_steps"]), float(r["episode_return"])) for r in rows if r["seed"] == seed and r["episode_return"] not in ("", "nan")]
+        if pts:
+            ax.plot(*zip(*pts), label=f"seed {seed}")
+        ev = [(float(r["env_steps"]), float(r["eval_return"])) for r in rows if r["seed"] == seed and r.get("eval_return") not in (None, "", "nan")]
+        if ev:
+            ax.plot(*zip(*ev), "o--", label=f"eval seed {seed}")
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("episode return")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    if ax.lines:
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)

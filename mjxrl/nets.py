@@ -1,0 +1,105 @@
+"""Networks: MLPs and an LSTM policy core, plus the squashed-Gaussian action head."""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "tanh": jnp.tanh,
+    "relu": nn.relu,
+    "swish": nn.swish,
+    "elu": nn.elu,
+}
+
+
+def activation(name: str) -> Callable[[jax.Array], jax.Array]:
+    """Look up an activation by name (``ValueError`` lists the valid ones)."""
+    if name not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {name!r}; valid: {', '.join(ACTIVATIONS)}")
+    return ACTIVATIONS[name]
+
+
+class MLP(nn.Module):
+    """Dense layers with an activation between them; the last layer is linear."""
+
+    hidden: Sequence[int]
+    out: int
+    act: str = "swish"
+    last_scale: float = 1.0
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        f = activation(self.act)
+        for width in self.hidden:
+            x = f(nn.Dense(width, kernel_init=nn.initializers.lecun_uniform())(x))
+        init = nn.initializers.variance_scaling(self.last_scale, "fan_avg", "uniform")
+        return nn.Dense(self.out, kernel_init=init)(x)
+
+
+class LSTMPolicyCore(nn.Module):
+    """MLP torso -> LSTM -> linear head; one time step, carry passed explicitly.
+
+    ``reset`` (bool) zeroes the carry before the step: episode starts in a rollout.
+    """
+
+    hidden: Sequence[int]
+    lstm_size: int
+    out: int
+    act: str = "swish"
+
+    @nn.compact
+    def __call__(self, carry, x: jax.Array, reset: jax.Array):
+        f = activation(self.act)
+        for width in self.hidden:
+            x = f(nn.Dense(width, kernel_init=nn.initializers.lecun_uniform())(x))
+        keep = (~reset)[..., None].astype(x.dtype)
+        carry = jax.tree.map(lambda c: c * keep, carry)
+        carry, y = nn.OptimizedLSTMCell(self.lstm_size)(carry, x)
+        init = nn.initializers.variance_scaling(0.01, "fan_avg", "uniform")
+        return carry, nn.Dense(self.out, kernel_init=init)(y)
+
+    @staticmethod
+    def initial_carry(batch_shape: tuple[int, ...], size: int):
+        """Zero (c, h) carry for a batch."""
+        z = jnp.zeros(batch_shape + (size,))
+        return (z, z)
+
+
+# --- squashed Gaussian ------------------------------------------------------------
+
+MIN_STD = 1e-3
+
+
+def gaussian_params(out: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Split a head output into (mean, std) with a softplus std floor."""
+    mean, scale = jnp.split(out, 2, axis=-1)
+    return mean, jax.nn.softplus(scale) + MIN_STD
+
+
+def gaussian_log_prob(x: jax.Array, mean: jax.Array, std: jax.Array) -> jax.Array:
+    """Log density of a diagonal Gaussian, summed over the last axis."""
+    z = (x - mean) / std
+    return jnp.sum(-0.5 * z**2 - jnp.log(std) - 0.5 * jnp.log(2 * jnp.pi), axis=-1)
+
+
+def gaussian_entropy(std: jax.Array) -> jax.Array:
+    """Entropy of a diagonal Gaussian (pre-squash), summed over the last axis."""
+    return jnp.sum(0.5 + 0.5 * jnp.log(2 * jnp.pi) + jnp.log(std), axis=-1)
+
+
+def gaussian_kl(mean0, std0, mean1, std1) -> jax.Array:
+    """KL(N0 || N1) of diagonal Gaussians; invariant under the tanh squash."""
+    return jnp.sum(jnp.log(std1 / std0) + (std0**2 + (mean0 - mean1) ** 2) / (2 * std1**2) - 0.5, axis=-1)
+
+
+def squash(raw: jax.Array, mode: str) -> jax.Array:
+    """Map an unbounded Gaussian sample to an action in [-1, 1]."""
+    if mode == "tanh":
+        return jnp.tanh(raw)
+    if mode == "clip":
+        return jnp.clip(raw, -1.0, 1.0)
+    raise ValueError(f"unknown action squash {mode!r}; valid: tanh, clip")

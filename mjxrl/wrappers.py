@@ -1,0 +1,177 @@
+"""Wrappers: action repeat on one env; vmap + auto-reset + episode statistics on a batch.
+
+Auto-reset keeps the pre-reset observation in ``final_obs`` so that truncated steps
+bootstrap from the true next state. Resets are real resets (fresh keys), computed only
+when some env in the batch finished (a ``lax.cond`` outside the vmap), so a batch whose
+episodes all end together (fixed-length tasks) pays for a reset once per episode.
+An env whose physics produced NaN/inf is reset, reported as terminated with zero
+reward, and counted in ``stats.nan_reset`` instead of poisoning the batch.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from mjxrl import core, physics
+
+
+class Wrapper(core.Env):
+    """Delegates everything to the wrapped env."""
+
+    def __init__(self, env: core.Env):
+        self.env = env
+        self.config = env.config
+        self.physics = env.physics
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    @property
+    def action_size(self) -> int:
+        return self.env.action_size
+
+    @property
+    def episode_length(self) -> int:
+        return self.env.episode_length
+
+    def reset(self, key: jax.Array) -> core.EnvState:
+        return self.env.reset(key)
+
+    def step(self, state: core.EnvState, action: jax.Array) -> core.EnvState:
+        return self.env.step(state, action)
+
+    def _reset(self, key):  # pragma: no cover - the public methods are overridden
+        return self.env.reset(key)
+
+    def _step(self, state, action):  # pragma: no cover
+        return self.env.step(state, action)
+
+
+class ActionRepeat(Wrapper):
+    """Repeat each action ``repeat`` times, summing rewards; stops at episode end."""
+
+    def __init__(self, env: core.Env, repeat: int):
+        super().__init__(env)
+        if repeat < 1:
+            raise ValueError(f"action repeat must be >= 1, got {repeat}")
+        self.repeat = repeat
+
+    @property
+    def episode_length(self) -> int:
+        return -(-self.env.episode_length // self.repeat)
+
+    @property
+    def dt(self) -> float:
+        return self.env.dt * self.repeat
+
+    def step(self, state: core.EnvState, action: jax.Array) -> core.EnvState:
+        def body(carry, _):
+            s, total = carry
+            nxt = self.env.step(s, action)
+            # after the episode ends, further inner steps are discarded
+            nxt = jax.tree.map(lambda a, b: jnp.where(s.done, a, b), s, nxt)
+            return (nxt, total + jnp.where(s.done, 0.0, nxt.reward)), None
+
+        start = state.replace(terminated=jnp.zeros_like(state.terminated), truncated=jnp.zeros_like(state.truncated))
+        (out, total), _ = jax.lax.scan(body, (start, jnp.zeros(())), None, length=self.repeat)
+        return out.replace(reward=total)
+
+
+def _where(mask: jax.Array, a, b):
+    """Per-env select over pytrees with a leading batch axis."""
+
+    def sel(x, y):
+        m = mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
+        return jnp.where(m, x, y)
+
+    return jax.tree.map(sel, a, b)
+
+
+def _finite(state: core.EnvState) -> jax.Array:
+    ok = physics.is_finite(state.data)
+    for v in jax.tree.leaves(state.obs):
+        if jnp.issubdtype(v.dtype, jnp.floating):
+            ok &= jnp.all(jnp.isfinite(v))
+    return ok & jnp.isfinite(state.reward)
+
+
+class VecEnv:
+    """A batch of ``num_envs`` copies of ``env`` with auto-reset and episode stats.
+
+    ``reset(key)`` and ``step(state, action)`` take and return batched ``EnvState``s
+    (leading axis ``num_envs``) whose ``final_obs`` and ``stats`` are set.
+    """
+
+    def __init__(self, env: core.Env, num_envs: int):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.env = env
+        self.num_envs = num_envs
+
+    @property
+    def action_size(self) -> int:
+        return self.env.action_size
+
+    def _fresh_stats(self, state: core.EnvState) -> core.EpisodeStats:
+        zeros = jnp.zeros((self.num_envs,))
+        izeros = jnp.zeros((self.num_envs,), jnp.int32)
+        return core.EpisodeStats(
+            episode_return=zeros,
+            episode_length=izeros,
+            done_return=zeros,
+            done_length=izeros,
+            done_metrics=jax.tree.map(jnp.zeros_like, state.metrics),
+            nan_reset=jnp.zeros((self.num_envs,), bool),
+        )
+
+    def reset(self, key: jax.Array) -> core.EnvState:
+        """Reset every env with its own key."""
+        state = jax.vmap(self.env.reset)(jax.random.split(key, self.num_envs))
+        return state.replace(final_obs=state.obs, stats=self._fresh_stats(state))
+
+    def step(self, state: core.EnvState, action: jax.Array, axis_names: tuple[str, ...] = ()) -> core.EnvState:
+        """Step every env; envs that finished (or went NaN) start a new episode.
+
+        ``axis_names``: vmap axes this batch is mapped over (e.g. seeds); the reset
+        branch is taken when any env of any of them finished, which keeps it a real
+        branch (a batched predicate would make vmap compute the reset every step).
+        """
+        inner = state.replace(final_obs=None, stats=None)
+        stepped = jax.vmap(self.env.step)(inner, action)
+        bad = ~jax.vmap(_finite)(stepped)
+        # NaN envs: zero reward, terminated, zeroed obs (never read: the env is reset)
+        stepped = stepped.replace(
+            reward=jnp.where(bad, 0.0, stepped.reward),
+            terminated=stepped.terminated | bad,
+            truncated=stepped.truncated & ~bad,
+            obs=jax.tree.map(lambda o: jnp.where(bad.reshape(bad.shape + (1,) * (o.ndim - 1)), 0, o), stepped.obs),
+        )
+        done = stepped.done
+        stats = self._update_stats(state.stats, stepped, done, bad)
+        final_obs = stepped.obs
+
+        def do_reset(s):
+            keys = jax.vmap(lambda k: jax.random.split(k)[1])(s.key)
+            fresh = jax.vmap(self.env.reset)(keys)
+            return _where(done, fresh, s)
+
+        any_done = jnp.any(done).astype(jnp.int32)
+        for name in axis_names:
+            any_done = jax.lax.pmax(any_done, name)
+        after = jax.lax.cond(any_done > 0, do_reset, lambda s: s, stepped)
+        # the transition's reward/flags belong to the step just taken, not to the reset
+        after = after.replace(reward=stepped.reward, terminated=stepped.terminated, truncated=stepped.truncated)
+        return after.replace(final_obs=final_obs, stats=stats)
+
+    def _update_stats(self, stats, stepped, done, bad) -> core.EpisodeStats:
+        ret = stats.episode_return + stepped.reward
+        length = stats.episode_length + 1
+        return core.EpisodeStats(
+            episode_return=jnp.where(done, 0.0, ret),
+            episode_length=jnp.where(done, 0, length),
+            done_return=jnp.where(done, ret, 0.0),
+            done_length=jnp.where(done, length, 0),
+            done_metrics=jax.tree.map(lambda m: jnp.where(done, m, 0.0), stepped.metrics),
+            nan_reset=bad,
+        )
