@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import time
 from typing import Any, Callable, Sequence
 
@@ -43,20 +44,32 @@ _NETWORK_KEYS = (
 # --------------------------------------------------------------------------
 # Compatibility shims
 # --------------------------------------------------------------------------
-def _device_put_replicated(x: Any, devices: Sequence[jax.Device]) -> Any:
+# Brax's trainers all pmap with axis_name='i' (``_PMAP_AXIS_NAME``).
+_BRAX_PMAP_AXIS_NAME = "i"
+
+
+def _device_put_replicated(
+    x: Any, devices: Sequence[jax.Device], axis_name: str = _BRAX_PMAP_AXIS_NAME
+) -> Any:
   """Replacement for the removed ``jax.device_put_replicated``.
 
   Every leaf of ``x`` gets a new leading axis of size ``len(devices)``; slice
   ``i`` lives on ``devices[i]``. The result is a global array sharded along
-  that axis (a ``NamedSharding`` over a 1-D mesh), which ``jax.pmap``
-  accepts as a per-device input.
+  that axis (a ``NamedSharding`` over a 1-D mesh), which is what ``jax.pmap``
+  produces and consumes in this jax.
+
+  The mesh axis is named ``axis_name`` on purpose: this jax's ``pmap``
+  returns outputs sharded over a mesh named after its ``axis_name``, and a
+  pmapped function fed first with a differently named mesh and then with its
+  own outputs compiles twice. With Brax's ``'i'`` the first ``training_epoch``
+  call compiles once and later epochs hit the cache.
   """
   devices = list(devices)
   if not devices:
     raise ValueError("`devices` must be a non-empty sequence of devices.")
-  mesh = jax.sharding.Mesh(np.array(devices), ("_replica",))
+  mesh = jax.sharding.Mesh(np.array(devices), (axis_name,))
   sharding = jax.sharding.NamedSharding(
-      mesh, jax.sharding.PartitionSpec("_replica")
+      mesh, jax.sharding.PartitionSpec(axis_name)
   )
 
   def put(leaf: Any) -> jax.Array:
@@ -105,6 +118,33 @@ def load_env(
   overrides = {"impl": "jax"}
   overrides.update(env_overrides or {})
   return registry.load(env_name, config_overrides=overrides)
+
+
+def _strip_weak_types(tree: Any) -> Any:
+  """Same as Brax's ``ppo.train._strip_weak_type``: drops weak-type flags."""
+  return jax.tree_util.tree_map(
+      lambda x: jnp.astype(jnp.asarray(x), jnp.asarray(x).dtype), tree
+  )
+
+
+def _strong_reset_env(env: Any) -> Any:
+  """Wraps a Playground env so ``reset`` returns no weak-typed leaves.
+
+  Playground's ``reset`` does ``data.replace(time=0.0)`` (a weak-typed
+  Python float). Brax's ``Evaluator`` jits ``generate_eval_unroll`` with the
+  previous eval state donated, so the first eval sees a weak ``time`` leaf
+  and the second a strong one: the whole eval unroll compiles twice (on the
+  2-core CPU: ~40 s). Values and dtypes are unchanged; only the flag goes.
+  Brax already strips weak types from the *training* env state itself.
+  """
+  from mujoco_playground import wrapper  # pylint: disable=import-outside-toplevel
+
+  class _StrongReset(wrapper.Wrapper):
+
+    def reset(self, rng: jax.Array) -> Any:
+      return _strip_weak_types(self.env.reset(rng))
+
+  return _StrongReset(env)
 
 
 def _block(tree: Any) -> Any:
@@ -217,6 +257,8 @@ def anchor_ppo_rate(
     num_timesteps: int = 20_000_000,
     overrides: dict[str, Any] | None = None,
     seed: int = 0,
+    *,
+    fix_eval_recompile: bool = False,
 ) -> dict[str, Any]:
   """Trains Playground ``CheetahRun`` with Brax PPO and measures throughput.
 
@@ -254,12 +296,19 @@ def anchor_ppo_rate(
     num_timesteps: Requested env steps (Brax may round up, see above).
     overrides: Config overrides, see above.
     seed: Brax PPO seed.
+    fix_eval_recompile: If True, pass Brax an ``eval_env`` whose reset output
+      has no weak-typed leaves (see :func:`_strong_reset_env`), so the eval
+      unroll compiles once instead of twice. Off by default: upstream
+      Playground+Brax pays that second compile inside the first update, so
+      ``time_to_first_update_s`` is only faithful with False. The steady
+      window is unaffected either way (both compiles precede it).
 
   Returns:
     dict with ``steps_per_s``, ``train_steps_per_s``,
     ``time_to_first_update_s`` (call start -> first callback after step 0,
     including env construction, compile, first training block and its eval),
-    ``final_eval_reward``, ``eval_s_mean`` (mean eval time per eval),
+    ``final_eval_reward``, ``eval_s_mean`` (mean time of the evals inside
+    the steady-state window),
     ``total_s``, ``num_steps`` (actual), ``config`` (effective train kwargs)
     and ``curve``: ``[(t_since_start_s, env_steps, eval_reward), ...]``.
   """
@@ -299,8 +348,10 @@ def anchor_ppo_rate(
         float(metrics.get("eval/episode_reward", float("nan"))),
     ))
     train_walltime.append(float(metrics.get("training/walltime", 0.0)))
-    if "eval/epoch_eval_time" in metrics:
-      eval_times.append(float(metrics["eval/epoch_eval_time"]))
+    eval_times.append(float(metrics.get("eval/epoch_eval_time", 0.0)))
+
+  if fix_eval_recompile and "eval_env" not in cfg:
+    cfg["eval_env"] = _strong_reset_env(env)
 
   ppo.train(
       environment=env,
@@ -317,15 +368,21 @@ def anchor_ppo_rate(
   d_steps = curve[last][1] - curve[first][1]
   d_wall = curve[last][0] - curve[first][0]
   d_train = train_walltime[last] - train_walltime[first]
+  # Evals that ran inside the steady-state window (after callback `first`).
+  window_evals = [eval_times[i] for i in post[1:] if i < len(eval_times)]
   return {
       "steps_per_s": d_steps / d_wall if d_wall > 0 else float("nan"),
       "train_steps_per_s": d_steps / d_train if d_train > 0 else float("nan"),
       "time_to_first_update_s": curve[first][0],
       "final_eval_reward": curve[-1][2],
-      "eval_s_mean": float(np.mean(eval_times[1:] or eval_times)),
+      "eval_s_mean": float(np.mean(window_evals)) if window_evals else 0.0,
       "total_s": total_s,
       "num_steps": curve[-1][1],
-      "config": {**cfg, "network": net_kwargs},
+      "config": {
+          **{k: v for k, v in cfg.items() if k != "eval_env"},
+          "network": net_kwargs,
+          "fix_eval_recompile": fix_eval_recompile,
+      },
       "curve": curve,
   }
 
@@ -340,9 +397,28 @@ def main(argv: Sequence[str] | None = None) -> None:
   p.add_argument("--steps", type=int, default=200)
   p.add_argument("--ppo-timesteps", type=int, default=60_000)
   p.add_argument("--no-ppo", action="store_true")
+  p.add_argument(
+      "--faithful-eval", action="store_true",
+      help="Keep upstream's double eval compile (slower smoke; see "
+      "anchor_ppo_rate(fix_eval_recompile=...)).",
+  )
+  p.add_argument(
+      "--keep-cpu-fusion-emitters", action="store_true",
+      help="Do not add --xla_cpu_use_fusion_emitters=false to XLA_FLAGS.",
+  )
   args = p.parse_args(argv)
+  if not args.keep_cpu_fusion_emitters:
+    # CPU-only XLA flag (no effect on GPU): on the 2-core dev box it cuts
+    # MJX compile time by ~30-40% at equal run speed, which keeps the smoke
+    # under 3 minutes. Must be set before the first jax call.
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" not in flags:
+      os.environ["XLA_FLAGS"] = (
+          flags + " --xla_cpu_use_fusion_emitters=false"
+      ).strip()
 
-  print("jax", jax.__version__, jax.devices(), "patched:",
+  print("jax", jax.__version__, jax.devices(), "XLA_FLAGS:",
+        repr(os.environ.get("XLA_FLAGS", "")), "patched:",
         patch_brax_for_new_jax())
   raw = anchor_raw_step_rate(args.num_envs, args.steps)
   print("raw:", json.dumps(raw))
@@ -363,9 +439,10 @@ def main(argv: Sequence[str] | None = None) -> None:
   )
   res = anchor_ppo_rate(
       num_envs=args.num_envs, num_timesteps=args.ppo_timesteps,
-      overrides=smoke,
+      overrides=smoke, fix_eval_recompile=not args.faithful_eval,
   )
   res.pop("config")
+  res["fix_eval_recompile"] = not args.faithful_eval
   print("ppo:", json.dumps(res))
 
 

@@ -1,0 +1,121 @@
+"""The ``mjxrl`` command line: ``train``, ``eval``, ``list``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+from mjxrl import config as config_lib
+
+
+def _train_parser(sub) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train a learner on an env",
+        description="Train on ENV_ID and write config.json, metrics.csv, tb/, checkpoints/ and curve.png into --out.",
+    )
+    p.add_argument("env_id", nargs="?", help="registered env id (see `mjxrl list`); omit with --resume")
+    p.add_argument("--algo", default=None, help="learner (default: ppo)")
+    p.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed")
+    p.add_argument("--total-steps", type=int, default=None, help="env steps per seed")
+    p.add_argument("--seed", type=int, default=None, help="first seed")
+    p.add_argument("--seeds", type=int, default=None, help="number of seeds, run in one vmapped program")
+    p.add_argument("--impl", default=None, help="physics backend: auto | jax")
+    p.add_argument("--out", default=None, help="run folder (default: runs/ENV_ID-TIMESTAMP)")
+    p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR from its last checkpoint")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any config field: train.<field>, ppo.<field> or env.<field> (e.g. ppo.learning_rate=1e-3)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _cmd_train(args) -> int:
+    from mjxrl import loops
+
+    flags = {
+        "algo": args.algo,
+        "num_envs": args.num_envs,
+        "total_steps": args.total_steps,
+        "seed": args.seed,
+        "num_seeds": args.seeds,
+        "impl": args.impl,
+    }
+    flags = {k: v for k, v in flags.items() if v is not None}
+    sets = loops.parse_set(args.set)
+    if args.resume:
+        out = pathlib.Path(args.resume)
+        cfg_path = out / "config.json"
+        if not cfg_path.exists():
+            raise SystemExit(f"mjxrl: {cfg_path} not found; --resume needs a folder written by `mjxrl train`")
+        saved = json.loads(cfg_path.read_text())
+        if args.env_id and args.env_id != saved["train"]["env_id"]:
+            raise SystemExit(f"mjxrl: {out} is a {saved['train']['env_id']} run, not {args.env_id}")
+        train = {**saved["train"], **flags, **sets["train"]}
+        ppo_over = {**saved["ppo"], **sets["ppo"]}
+        env = {**saved["env"], **sets["env"]}
+    else:
+        if not args.env_id:
+            raise SystemExit("mjxrl train: give an ENV_ID (see `mjxrl list`) or --resume DIR")
+        train = {"env_id": args.env_id, **flags, **sets["train"]}
+        ppo_over, env = sets["ppo"], sets["env"]
+        out = pathlib.Path(args.out or f"runs/{args.env_id}-{time.strftime('%Y%m%d-%H%M%S')}")
+    config = loops.make_config(train, ppo_over, env)
+    result = loops.train(config, out_dir=out, resume=bool(args.resume), verbose=not args.quiet)
+    last = [r for r in result.metrics if r["iteration"] == result.metrics[-1]["iteration"]] if result.metrics else []
+    for r in last:
+        print(f"seed {int(r['seed'])}: env steps {int(r['env_steps']):,}, episode return {r['episode_return']:.2f}")
+    print(f"run written to {out}")
+    return 0
+
+
+def _cmd_eval(args) -> int:
+    import jax
+    import numpy as np
+
+    from mjxrl import loops
+
+    setup, state = loops.load_run(args.run_dir)
+    seeds = setup.config.train.num_seeds
+    for s in range(seeds):
+        learner = state.learner if seeds == 1 else jax.tree.map(lambda x: x[s], state.learner)
+        ret = np.asarray(jax.jit(lambda l, k: loops.evaluate(setup, l, k, args.episodes))(learner, jax.random.PRNGKey(args.seed)))
+        print(f"seed {setup.config.train.seed + s}: return mean {ret.mean():.2f} std {ret.std():.2f} over {args.episodes} episodes")
+    return 0
+
+
+def _cmd_list(args) -> int:
+    import mjxrl
+
+    for env_id in mjxrl.registered_envs():
+        cfg = mjxrl.env_config(env_id)
+        print(f"{env_id:20s} {json.dumps(config_lib.to_dict(cfg))}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``mjxrl`` command."""
+    parser = argparse.ArgumentParser(prog="mjxrl", description="Accelerator-native robot learning on MuJoCo MJX.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _train_parser(sub)
+    pe = sub.add_parser("eval", help="evaluate a trained run", description="Evaluate the latest checkpoint of a run.")
+    pe.add_argument("run_dir", help="folder written by `mjxrl train`")
+    pe.add_argument("--episodes", type=int, default=16, help="episodes (parallel envs) per seed")
+    pe.add_argument("--seed", type=int, default=0, help="evaluation seed")
+    sub.add_parser("list", help="list registered envs", description="List the registered envs and their defaults.")
+    args = parser.parse_args(argv)
+    try:
+        return {"train": _cmd_train, "eval": _cmd_eval, "list": _cmd_list}[args.command](args)
+    except ValueError as exc:
+        print(f"mjxrl: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,39 @@
+"""PPO learns PointMassEasy (MLP and LSTM policies) within a CPU-minute budget, fixed seeds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mjxrl import loops
+
+ENV = {"episode_length": 100, "solver_iterations": 1, "ls_iterations": 1}
+PPO = {
+    "unroll_length": 20,
+    "batch_size": 32,
+    "num_minibatches": 4,
+    "num_updates_per_batch": 4,
+    "learning_rate": 1e-3,
+    "policy_hidden": (32, 32),
+    "value_hidden": (64, 64),
+    "entropy_cost": 1e-3,
+    "discounting": 0.97,
+}
+
+
+def _learn(ppo_over, steps):
+    cfg = loops.make_config(
+        {"env_id": "PointMassEasy", "num_envs": 32, "total_steps": steps, "seed": 0}, {**PPO, **ppo_over}, ENV
+    )
+    result = loops.train(cfg, verbose=False)
+    rets = [r["episode_return"] for r in result.metrics if not np.isnan(r["episode_return"])]
+    return rets
+
+
+@pytest.mark.parametrize("ppo_over", [{}, {"recurrent": True, "lstm_size": 32}], ids=["mlp", "lstm"])
+def test_ppo_learns_point_mass(ppo_over):
+    rets = _learn(ppo_over, 300_000)
+    first, last = np.mean(rets[:2]), np.mean(rets[-3:])
+    # random policy: ~1 per 100-step episode; reaching and holding the target: > 40
+    assert first < 10, f"task too easy at start: {first}"
+    assert last > 30, f"no learning: first {first:.2f}, last {last:.2f}, curve {np.round(rets, 1)}"
