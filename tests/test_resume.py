@@ -87,7 +87,9 @@ def test_sigkill_then_resume(tmp_path):
     killed_at = checkpoint.latest_step(ckpts)
     assert killed_at is not None and killed_at >= 6, "the run checkpointed before the kill"
     cfg = loops.ExperimentConfig.from_json(json.loads((out / "config.json").read_text()))
-    cfg = loops.make_config({**loops.config_lib.to_dict(cfg.train), "total_steps": (killed_at + 2) * 80}, loops.config_lib.to_dict(cfg.ppo), cfg.env)
+    per_iter = loops.build(cfg).steps_per_iteration
+    train_cfg = {**loops.config_lib.to_dict(cfg.train), "total_steps": (killed_at + 2) * per_iter}
+    cfg = loops.make_config(train_cfg, loops.config_lib.to_dict(cfg.ppo), cfg.env)
     resumed = loops.train(cfg, out_dir=out, resume=True, verbose=False)
     assert int(resumed.state.iteration) == killed_at + 2
     assert resumed.metrics[0]["iteration"] == killed_at + 2
