@@ -28,10 +28,8 @@ import numpy as np
 
 ENV_NAME = "CheetahRun"
 
-# Brax PPO keyword arguments that Playground's config may carry but which are
-# not arguments of ``brax.training.agents.ppo.train`` (none today; kept as a
-# guard so that a future Playground key does not crash the anchor).
-_NON_TRAIN_KEYS = ("network_factory",)
+# ``overrides`` keys routed to ``ppo_networks.make_ppo_networks`` rather than
+# to ``ppo.train`` (Playground itself nests them under ``network_factory``).
 _NETWORK_KEYS = (
     "policy_hidden_layer_sizes",
     "value_hidden_layer_sizes",
@@ -326,8 +324,6 @@ def anchor_ppo_rate(
 
   cfg = playground_ppo_config(ENV_NAME)
   net_kwargs = {**(cfg.pop("network_factory", None) or {}), **net_kwargs}
-  for k in _NON_TRAIN_KEYS:
-    cfg.pop(k, None)
   cfg.update(num_timesteps=num_timesteps, num_evals=4, num_eval_envs=32)
   if num_envs is not None:
     cfg["num_envs"] = num_envs

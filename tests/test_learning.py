@@ -7,7 +7,7 @@ import pytest
 
 from mjxrl import loops
 
-ENV = {"episode_length": 100, "solver_iterations": 1, "ls_iterations": 1}
+ENV = {"episode_length": 500, "solver_iterations": 1, "ls_iterations": 1}
 PPO = {
     "unroll_length": 20,
     "batch_size": 32,
@@ -16,8 +16,8 @@ PPO = {
     "learning_rate": 1e-3,
     "policy_hidden": (32, 32),
     "value_hidden": (64, 64),
-    "entropy_cost": 1e-3,
-    "discounting": 0.97,
+    "entropy_cost": 1e-2,
+    "discounting": 0.99,
 }
 
 
@@ -32,8 +32,9 @@ def _learn(ppo_over, steps):
 
 @pytest.mark.parametrize("ppo_over", [{}, {"recurrent": True, "lstm_size": 32}], ids=["mlp", "lstm"])
 def test_ppo_learns_point_mass(ppo_over):
-    rets = _learn(ppo_over, 300_000)
+    rets = _learn(ppo_over, 1_200_000)
     first, last = np.mean(rets[:2]), np.mean(rets[-3:])
-    # random policy: ~1 per 100-step episode; reaching and holding the target: > 40
+    # random policy: ~1 per 500-step episode (the target is 1.5 cm wide); reaching it and
+    # holding it earns up to ~450 (seed 0, MLP: ~370 after 1M steps)
     assert first < 10, f"task too easy at start: {first}"
-    assert last > 30, f"no learning: first {first:.2f}, last {last:.2f}, curve {np.round(rets, 1)}"
+    assert last > 150, f"no learning: first {first:.2f}, last {last:.2f}, curve {np.round(rets, 1)}"
