@@ -1,8 +1,11 @@
 """``CheetahRun``: the DM Control cheetah, run task.
 
 Model: ``cheetah.xml`` from the installed dm_control suite, compiled unchanged except
-for the solver iteration limits (config fields; the suite uses MuJoCo's defaults,
-Newton 100/50, which are also our defaults so the task matches the suite).
+for the solver iteration limits: Newton 4 iterations / 8 line-search iterations by
+default (as MuJoCo Playground; the suite uses 100/50). With a handful of foot contacts
+Newton converges in a few iterations, so the parity test against the suite passes at
+these limits, while MJX step time grows with them (config fields
+``solver_iterations``/``ls_iterations``).
 
 Task (as ``dm_control.suite.cheetah.run``):
   * control timestep 0.01 s = 1 physics step; 1000 steps (10 s), truncation only.
@@ -33,6 +36,8 @@ class CheetahConfig(core.EnvConfig):
 
     episode_length: int = 1000
     settle_steps: int = 200
+    solver_iterations: int = 4
+    ls_iterations: int = 8
 
     def validate(self) -> None:
         super().validate()

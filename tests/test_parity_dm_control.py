@@ -1,10 +1,13 @@
 """Parity of our MJX tasks with dm_control's suite from matched physics states.
 
-Tolerance: MJX runs in float32 and MuJoCo in float64; both use the same Newton solver
-limits, so per-step differences are float32 round-off (~1e-6 relative) that contact
-events amplify over the horizon. We compare 120 steps from several random states and
-allow 2e-2 absolute on observations (velocities are O(10)) and 1e-2 on rewards
-(in [0, 1]); measured maxima are printed by the test on failure.
+Tolerance: MJX runs in float32 and MuJoCo in float64. With the suite's own solver
+limits (Newton 100/50) the remaining difference is float32 round-off: measured max
+8e-5 absolute on observations whose magnitude reaches 65 (joint velocities), i.e.
+~1e-6 relative, and 4e-7 on rewards, over 120 steps from 3 random states. We allow
+1e-3 / 1e-5 (about 10x the measurement). CheetahRun's default limits (4/8, as
+Playground) leave Newton unconverged at some contact events: measured max 0.057 on
+observations (0.1% of their range) and 1.1e-4 on rewards; the default-settings case
+allows 0.2 / 1e-3 so that a regression in the default model still fails.
 """
 
 from __future__ import annotations
@@ -63,12 +66,20 @@ def _random_states(env, n, rng):
     return states
 
 
+SUITE_SOLVER = {"solver_iterations": 100, "ls_iterations": 50}
+
+
 @pytest.mark.parametrize(
-    "env_id,domain,task,obs_tol,rew_tol",
-    [("CheetahRun", "cheetah", "run", 2e-2, 1e-2), ("PointMassEasy", "point_mass", "easy", 1e-4, 1e-4)],
+    "env_id,domain,task,overrides,obs_tol,rew_tol",
+    [
+        ("CheetahRun", "cheetah", "run", SUITE_SOLVER, 1e-3, 1e-5),
+        ("CheetahRun", "cheetah", "run", {}, 0.2, 1e-3),
+        ("PointMassEasy", "point_mass", "easy", {}, 1e-5, 1e-5),
+    ],
+    ids=["cheetah-suite-solver", "cheetah-default", "point-mass"],
 )
-def test_parity_with_dm_control(env_id, domain, task, obs_tol, rew_tol):
-    env = mjxrl.make(env_id)
+def test_parity_with_dm_control(env_id, domain, task, overrides, obs_tol, rew_tol):
+    env = mjxrl.make(env_id, **overrides)
     rng = np.random.default_rng(1)
     for qpos, qvel in _random_states(env, 3, rng):
         actions = rng.uniform(-1, 1, (STEPS, env.action_size)).astype(np.float32)
