@@ -76,7 +76,7 @@ def test_sigkill_then_resume(tmp_path):
     cmd = [sys.executable, "-m", "mjxrl.cli", "train", train.pop("env_id"), "--out", str(out), "--quiet"]
     cmd += [f"--set=train.{k}={v}" for k, v in train.items()] + [f"--set={s}" for s in sets]
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=jax.config.jax_compilation_cache_dir or "")
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(cmd, env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     ckpts = out / "checkpoints"
     deadline = time.time() + 240
     while time.time() < deadline and (checkpoint.latest_step(ckpts) or 0) < 6:

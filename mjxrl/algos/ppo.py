@@ -33,17 +33,22 @@ Obs = dict[str, jax.Array]
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
-    """PPO hyperparameters (defaults: a CPU-sized CheetahRun configuration)."""
+    """PPO hyperparameters.
+
+    Defaults are a CPU-sized CheetahRun configuration (Brax/Playground's GPU config is
+    unroll 30, batch 1024 x 32 minibatches, 16 epochs, policy 4x32, value 5x256,
+    discount 0.995: too heavy for a 2-core CPU).
+    """
 
     unroll_length: int = 20
     batch_size: int = 64
-    num_minibatches: int = 4
+    num_minibatches: int = 8
     num_updates_per_batch: int = 4
-    learning_rate: float = 3e-4
+    learning_rate: float = 1e-3
     lr_schedule: Literal["constant", "linear"] = "constant"
     schedule_updates: int = 0
     entropy_cost: float = 1e-2
-    discounting: float = 0.97
+    discounting: float = 0.99
     gae_lambda: float = 0.95
     reward_scaling: float = 1.0
     objective: Literal["clip", "kl"] = "clip"
@@ -55,8 +60,8 @@ class PPOConfig:
     normalize_advantage: bool = True
     normalize_observations: bool = True
     max_grad_norm: float = 1.0
-    policy_hidden: tuple[int, ...] = (32, 32, 32, 32)
-    value_hidden: tuple[int, ...] = (256, 256, 256, 256, 256)
+    policy_hidden: tuple[int, ...] = (64, 64)
+    value_hidden: tuple[int, ...] = (128, 128)
     activation: str = "swish"
     recurrent: bool = False
     lstm_size: int = 64
