@@ -1,0 +1,241 @@
+"""Throughput of mjxrl on CheetahRun against the anchor (Playground CheetahRun + Brax PPO).
+
+Two measurements, both sides in the same process and with the same settings:
+
+* raw env-step rate: random actions, ``jit(scan(vmap(step)))``, timed after a warm-up
+  call, compile time reported separately;
+* PPO training rate: env steps/s of the whole training loop in steady state (compile
+  excluded), plus the time from the call's start to the end of the first update.
+
+PPO settings: on an accelerator both sides use Playground's own CheetahRun config
+(2048 envs, unroll 30, batch 1024 x 32 minibatches, 16 epochs, policy 4x32, value
+5x256, discount 0.995, reward scaling 10). On a CPU that config needs ~1M env steps
+per update (minutes per update on 2 cores), so both sides use mjxrl's CPU-sized
+defaults (``--cpu-config``, see :data:`CPU_PPO`) at each env count.
+
+Usage::
+
+    python -m benchmarks.train_throughput --out benchmarks/results/cpu_train_throughput.json
+    python -m benchmarks.train_throughput --raw-envs 256,1024,4096,16384 --ppo-envs 2048 --out gpu.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from mjxrl import loops
+from mjxrl.algos import ppo
+
+# Playground's CheetahRun Brax PPO config, in mjxrl's terms.
+PLAYGROUND_PPO = dict(
+    unroll_length=30,
+    batch_size=1024,
+    num_minibatches=32,
+    num_updates_per_batch=16,
+    learning_rate=1e-3,
+    entropy_cost=1e-2,
+    discounting=0.995,
+    gae_lambda=0.95,
+    reward_scaling=10.0,
+    clipping_epsilon=0.3,
+    max_grad_norm=0.0,
+    policy_hidden=(32, 32, 32, 32),
+    value_hidden=(256, 256, 256, 256, 256),
+    activation="swish",
+)
+# mjxrl's CPU-sized defaults (see ppo.PPOConfig), used for both sides on a CPU.
+CPU_PPO = {f.name: getattr(ppo.PPOConfig(), f.name) for f in dataclasses.fields(ppo.PPOConfig)}
+
+
+def to_brax(ppo_cfg: dict[str, Any], num_envs: int) -> dict[str, Any]:
+    """The same PPO hyperparameters as Brax ``ppo.train`` overrides."""
+    return dict(
+        num_envs=num_envs,
+        unroll_length=ppo_cfg["unroll_length"],
+        batch_size=ppo_cfg["batch_size"],
+        num_minibatches=ppo_cfg["num_minibatches"],
+        num_updates_per_batch=ppo_cfg["num_updates_per_batch"],
+        learning_rate=ppo_cfg["learning_rate"],
+        entropy_cost=ppo_cfg["entropy_cost"],
+        discounting=ppo_cfg["discounting"],
+        gae_lambda=ppo_cfg["gae_lambda"],
+        reward_scaling=ppo_cfg["reward_scaling"],
+        clipping_epsilon=ppo_cfg["clipping_epsilon"],
+        max_grad_norm=ppo_cfg["max_grad_norm"] or None,
+        normalize_observations=True,
+        policy_hidden_layer_sizes=tuple(ppo_cfg["policy_hidden"]),
+        value_hidden_layer_sizes=tuple(ppo_cfg["value_hidden"]),
+    )
+
+
+def versions() -> dict[str, str]:
+    """Versions of everything that shapes the numbers."""
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for name in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "playground", "mjxrl"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = "missing"
+    return out
+
+
+def device_name() -> str:
+    """The accelerator (or CPU) the numbers come from."""
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        return f"cpu ({os.cpu_count()} cores, {platform.processor() or platform.machine()})"
+    return f"{d.platform} {getattr(d, 'device_kind', '')}".strip()
+
+
+def _block(tree):
+    return jax.tree.map(lambda x: x.block_until_ready() if hasattr(x, "block_until_ready") else x, tree)
+
+
+def ours_raw_step_rate(num_envs: int, steps: int = 1000, seed: int = 0) -> dict[str, float]:
+    """mjxrl CheetahRun stepped exactly like :func:`benchmarks.anchor.anchor_raw_step_rate`."""
+    import mjxrl
+
+    env = mjxrl.make("CheetahRun", impl="jax")
+    key, k_reset = jax.random.split(jax.random.PRNGKey(seed))
+    state = _block(jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, num_envs)))
+    step = jax.vmap(env.step)
+
+    def rollout(state, key):
+        def body(carry, _):
+            s, k = carry
+            k, k_act = jax.random.split(k)
+            a = jax.random.uniform(k_act, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
+            return (step(s, a), k), None
+
+        (state, key), _ = jax.lax.scan(body, (state, key), None, length=steps)
+        return state, key
+
+    t = time.perf_counter()
+    compiled = jax.jit(rollout).lower(state, key).compile()
+    compile_s = time.perf_counter() - t
+    state, key = _block(compiled(state, key))
+    t = time.perf_counter()
+    _block(compiled(state, key))
+    run_s = time.perf_counter() - t
+    return {"steps_per_s": num_envs * steps / run_s, "compile_s": compile_s, "run_s": run_s}
+
+
+def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, iterations_per_chunk: int = 1) -> dict[str, float]:
+    """Steady-state env steps/s of mjxrl's training loop and time to the first update."""
+    t_start = time.perf_counter()
+    cfg = loops.make_config(
+        {"env_id": "CheetahRun", "num_envs": num_envs, "iterations_per_chunk": iterations_per_chunk, "impl": "jax",
+         "total_steps": 10**12},
+        ppo_cfg,
+    )
+    setup = loops.build(cfg)
+    state = _block(loops.init_states(setup))
+    t = time.perf_counter()
+    chunk = jax.jit(loops.make_chunk_fn(setup), donate_argnums=0).lower(state).compile()
+    compile_s = time.perf_counter() - t
+    state, m = _block(chunk(state))
+    first_update_s = time.perf_counter() - t_start
+    t = time.perf_counter()
+    for _ in range(chunks):
+        state, m = _block(chunk(state))
+    run_s = time.perf_counter() - t
+    steps = chunks * setup.iterations_per_chunk * setup.steps_per_iteration
+    return {
+        "steps_per_s": steps / run_s,
+        "compile_s": compile_s,
+        "time_to_first_update_s": first_update_s,
+        "steps_per_iteration": setup.steps_per_iteration,
+        "measured_steps": steps,
+        "episode_return": float(m["episode_return"]),
+    }
+
+
+def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], anchor: bool, ppo_chunks: int,
+        anchor_evals: int, raw_steps: int) -> list[dict[str, Any]]:
+    """Measure every row; anchor and ours side by side per env count."""
+    if anchor:
+        from benchmarks import anchor as anchor_mod
+
+        anchor_mod.patch_brax_for_new_jax()
+    base = {"device": device_name(), "versions": versions(), "command": " ".join(sys.argv)}
+    rows = []
+    for n in raw_envs:
+        ours = ours_raw_step_rate(n, raw_steps)
+        ref = anchor_mod.anchor_raw_step_rate(n, raw_steps) if anchor else None
+        rows.append(_row(base, "raw_step", n, ours, ref))
+        _print_row(rows[-1])
+    for n in ppo_envs:
+        ours = ours_ppo_rate(n, ppo_cfg, ppo_chunks)
+        ref = None
+        if anchor:
+            per_update = ppo_cfg["batch_size"] * ppo_cfg["num_minibatches"] * ppo_cfg["unroll_length"]
+            steps = per_update * (anchor_evals - 1) * 2
+            ref = anchor_mod.anchor_ppo_rate(
+                n, steps, dict(to_brax(ppo_cfg, n), num_evals=anchor_evals, num_eval_envs=32, num_resets_per_eval=0)
+            )
+            ref = {k: v for k, v in ref.items() if k != "curve"} | {"curve": ref.get("curve")}
+        rows.append(_row(base, "ppo_train", n, ours, ref, ppo_cfg))
+        _print_row(rows[-1])
+    return rows
+
+
+def _row(base, kind, n, ours, ref, ppo_cfg=None) -> dict[str, Any]:
+    row = dict(base, kind=kind, num_envs=n, ours_steps_per_s=ours["steps_per_s"], compile_s=ours["compile_s"], ours=ours)
+    if ref is not None:
+        row.update(anchor_steps_per_s=ref["steps_per_s"], ratio=ours["steps_per_s"] / ref["steps_per_s"],
+                   anchor_compile_s=ref.get("compile_s"), anchor=ref)
+    if ppo_cfg is not None:
+        row["ppo_config"] = {k: list(v) if isinstance(v, tuple) else v for k, v in ppo_cfg.items()}
+    return row
+
+
+def _print_row(r: dict[str, Any]) -> None:
+    anchor = f"{r['anchor_steps_per_s']:>12,.0f}  {r['ratio']:6.2f}x" if "ratio" in r else f"{'-':>12}  {'-':>7}"
+    print(f"{r['kind']:10s} {r['num_envs']:>7}  {r['ours_steps_per_s']:>12,.0f}  {anchor}  compile {r['compile_s']:6.1f}s",
+          flush=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """CLI entry point: measure, print a table, write JSON."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="JSON file to write")
+    on_cpu = jax.devices()[0].platform == "cpu"
+    p.add_argument("--raw-envs", default="64,256,1024" if on_cpu else "256,1024,4096,16384")
+    p.add_argument("--ppo-envs", default="64,256,1024" if on_cpu else "2048")
+    p.add_argument("--raw-steps", type=int, default=200 if on_cpu else 1000)
+    p.add_argument("--ppo-chunks", type=int, default=3, help="timed training iterations (after the first)")
+    p.add_argument("--anchor-evals", type=int, default=4, help="Brax num_evals (>= 3) for the anchor's rate")
+    p.add_argument("--cpu-config", action="store_true", default=None, help="CPU-sized PPO config on both sides")
+    p.add_argument("--no-anchor", action="store_true", help="skip the Playground/Brax side")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override (both sides)")
+    args = p.parse_args(argv)
+    cpu_config = on_cpu if args.cpu_config is None else args.cpu_config
+    ppo_cfg = dict(CPU_PPO if cpu_config else PLAYGROUND_PPO)
+    for kv in args.set:
+        k, v = kv.split("=", 1)
+        ppo_cfg[k] = json.loads(v)
+    ints = lambda s: [int(x) for x in s.split(",") if x]  # noqa: E731
+    print(f"device: {device_name()} | ppo config: {'cpu-sized' if cpu_config else 'playground'}")
+    print(f"{'kind':10s} {'envs':>7}  {'ours steps/s':>12}  {'anchor':>12}  {'ratio':>7}")
+    rows = run(ints(args.raw_envs), ints(args.ppo_envs), ppo_cfg, not args.no_anchor, args.ppo_chunks, args.anchor_evals,
+               args.raw_steps)
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(rows, f, indent=2, default=str)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
