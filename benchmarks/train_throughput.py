@@ -78,6 +78,19 @@ def to_brax(ppo_cfg: dict[str, Any], num_envs: int) -> dict[str, Any]:
     )
 
 
+def fit_batch(ppo_cfg: dict[str, Any], num_envs: int) -> dict[str, Any]:
+    """Grow ``batch_size`` so that each update holds a whole number of env batches.
+
+    Both PPO implementations need ``batch_size * num_minibatches`` to be a multiple of
+    ``num_envs``; the CPU config (512 sequences) is widened for 1024+ envs.
+    """
+    seqs = ppo_cfg["batch_size"] * ppo_cfg["num_minibatches"]
+    if seqs % num_envs == 0:
+        return ppo_cfg
+    per_mb = -(-num_envs // ppo_cfg["num_minibatches"])
+    return dict(ppo_cfg, batch_size=max(ppo_cfg["batch_size"], per_mb))
+
+
 def versions() -> dict[str, str]:
     """Versions of everything that shapes the numbers."""
     import importlib.metadata as md
@@ -177,6 +190,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
         rows.append(_row(base, "raw_step", n, ours, ref))
         _print_row(rows[-1])
     for n in ppo_envs:
+        ppo_cfg = fit_batch(ppo_cfg, n)
         ours = ours_ppo_rate(n, ppo_cfg, ppo_chunks)
         ref = None
         if anchor:
