@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Build what a GPU device call carries: wheels of what the GPU machine lacks (.whl) and the
+# dm_control suite XMLs (.whl_extra; the 56 MB dm_control wheel does not fit the 64 MiB carry).
+set -euo pipefail
+../shared/device/fetch-wheels mujoco mujoco-core mujoco-studio glfw pyopengl mujoco-mjx brax jaxopt ml-collections \
+  tensorboardx trimesh playground mediapy lxml
+src=$(python3 -c "import importlib.util as u; print(list(u.find_spec('dm_control').submodule_search_locations)[0])")
+rm -rf .whl_extra && mkdir -p .whl_extra/dm_control/suite && touch .whl_extra/dm_control/__init__.py
+cp "$src"/suite/*.xml .whl_extra/dm_control/suite/ && cp -r "$src"/suite/common .whl_extra/dm_control/suite/
+rm -rf .whl_extra/dm_control/suite/common/__pycache__ .whl_extra/dm_control/suite/common/*.py
+grep -qx "/.whl_extra/" .git/info/exclude || echo "/.whl_extra/" >> .git/info/exclude
+du -sh .whl .whl_extra
