@@ -5,7 +5,11 @@ for the solver iteration limits: Newton 4 iterations / 8 line-search iterations 
 default (as MuJoCo Playground; the suite uses 100/50). With a handful of foot contacts
 Newton converges in a few iterations, so the parity test against the suite passes at
 these limits, while MJX step time grows with them (config fields
-``solver_iterations``/``ls_iterations``).
+``solver_iterations``/``ls_iterations``). MJX collision is limited to the 4 nearest geom
+pairs and 6 contact points (``max_geom_pairs``/``max_contact_points``, as Playground):
+MJX-JAX otherwise carries all 35 candidate contacts through the solver every step,
+2.6x slower on the CPU (benchmarks/NOTES.md), with the same trajectories in the parity
+test (the active contacts are always among the nearest).
 
 Task (as ``dm_control.suite.cheetah.run``):
   * control timestep 0.01 s = 1 physics step; 1000 steps (10 s), truncation only.
@@ -38,6 +42,8 @@ class CheetahConfig(core.EnvConfig):
     settle_steps: int = 200
     solver_iterations: int = 4
     ls_iterations: int = 8
+    max_contact_points: int = 6
+    max_geom_pairs: int = 4
 
     def validate(self) -> None:
         super().validate()
@@ -52,6 +58,7 @@ class CheetahRun(core.Env):
         self.config = config
         spec = dm_suite.load_suite_spec("cheetah.xml")
         dm_suite.set_solver(spec, config.solver_iterations, config.ls_iterations)
+        dm_suite.limit_contacts(spec, config.max_contact_points, config.max_geom_pairs)
         mj_model = spec.compile()
         self.physics = physics.load(mj_model, n_substeps=1, impl=config.impl)
         limited = mj_model.jnt_limited.astype(bool)

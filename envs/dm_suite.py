@@ -26,3 +26,15 @@ def set_solver(spec: mujoco.MjSpec, iterations: int, ls_iterations: int) -> None
     """Solver iteration limits (they dominate MJX step time)."""
     spec.option.iterations = iterations
     spec.option.ls_iterations = ls_iterations
+
+
+def limit_contacts(spec: mujoco.MjSpec, max_contact_points: int, max_geom_pairs: int) -> None:
+    """MJX collision limits (custom numerics read by ``mjx.put_model``); 0 = no limit.
+
+    MJX-JAX allocates a contact slot for every candidate geom pair, so the solver works
+    on all of them every step; keeping the nearest few is what makes a scene cheap.
+    """
+    if max_contact_points > 0:
+        spec.add_numeric(name="max_contact_points", data=[max_contact_points])
+    if max_geom_pairs > 0:
+        spec.add_numeric(name="max_geom_pairs", data=[max_geom_pairs])

@@ -56,6 +56,9 @@ def load(mj_model: mujoco.MjModel, *, n_substeps: int = 1, impl: str = "auto") -
     if n_substeps < 1:
         raise ValueError(f"n_substeps must be >= 1, got {n_substeps}")
     impl = resolve_impl(impl)
+    supported = (mujoco.mjtIntegrator.mjINT_EULER, mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
+    if mj_model.opt.integrator not in supported:
+        raise ValueError(f"integrator {mujoco.mjtIntegrator(mj_model.opt.integrator).name} is not supported; use Euler or implicitfast")
     model = mjx.put_model(mj_model, impl="jax")
     return Physics(mj_model=mj_model, model=model, n_substeps=n_substeps, impl=impl)
 
@@ -66,18 +69,29 @@ def _strip_weak_types(tree):
     return jax.tree.map(lambda x: jnp.asarray(x, dtype=x.dtype) if hasattr(x, "dtype") else x, tree)
 
 
-def _sync_derived(phys: Physics, data: mjx.Data) -> mjx.Data:
-    """Recompute position/velocity-dependent fields for the current qpos/qvel."""
+def _position_velocity(phys: Physics, data: mjx.Data) -> mjx.Data:
+    """Position- and velocity-dependent stages (MuJoCo's ``mj_step1``)."""
     m = phys.model
-    data = mjx.kinematics(m, data)
-    data = mjx.com_pos(m, data)
-    data = mjx.tendon(m, data)
-    data = mjx.com_vel(m, data)
-    data = mjx.subtree_vel(m, data)
-    if phys.mj_model.nsensor:
-        data = mjx.sensor_pos(m, data)
-        data = mjx.sensor_vel(m, data)
-    return data
+    data = mjx.fwd_position(m, data)
+    data = mjx.sensor_pos(m, data)
+    data = mjx.fwd_velocity(m, data)
+    return mjx.sensor_vel(m, data)
+
+
+def _acceleration_integrate(phys: Physics, data: mjx.Data) -> mjx.Data:
+    """Actuation, acceleration, constraint solve and Euler/implicit integration
+    (MuJoCo's ``mj_step2``), reusing the position/velocity stages already in ``data``."""
+    m = phys.model
+    data = mjx.fwd_actuation(m, data)
+    data = mjx.fwd_acceleration(m, data)
+    if data._impl.efc_J.size == 0:  # no constraint rows: the smooth acceleration is final
+        data = data.replace(qacc=data.qacc_smooth)
+    else:
+        data = mjx.solve(m, data)
+        data = mjx.sensor_acc(m, data)
+    if phys.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER:
+        return mjx.euler(m, data)
+    return mjx.implicit(m, data)
 
 
 def reset_data(phys: Physics, qpos: jax.Array, qvel: jax.Array | None = None) -> mjx.Data:
@@ -95,14 +109,19 @@ def forward(phys: Physics, data: mjx.Data) -> mjx.Data:
 
 
 def step(phys: Physics, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
-    """Advance one control step (``n_substeps`` physics steps) holding ``ctrl``."""
+    """Advance one control step (``n_substeps`` physics steps) holding ``ctrl``.
+
+    Each physics step is ``mj_step2`` then ``mj_step1`` (dm_control's legacy order):
+    the same work as one ``mjx.step``, but the derived fields end up describing the new
+    state. ``data`` must come from :func:`reset_data` or :func:`step`.
+    """
     data = data.replace(ctrl=jnp.asarray(ctrl, data.ctrl.dtype))
 
     def substep(d, _):
-        return mjx.step(phys.model, d), None
+        return _position_velocity(phys, _acceleration_integrate(phys, d)), None
 
     data, _ = jax.lax.scan(substep, data, None, length=phys.n_substeps)
-    return _sync_derived(phys, data)
+    return data
 
 
 def is_finite(data: mjx.Data) -> jax.Array:

@@ -5,7 +5,8 @@ limits (Newton 100/50) the remaining difference is float32 round-off: measured m
 8e-5 absolute on observations whose magnitude reaches 65 (joint velocities), i.e.
 ~1e-6 relative, and 4e-7 on rewards, over 120 steps from 3 random states. We allow
 1e-3 / 1e-5 (about 10x the measurement). CheetahRun's default limits (4/8, as
-Playground) leave Newton unconverged at some contact events: measured max 0.057 on
+Playground, with
+MJX's contact limits) leave Newton unconverged at some contact events: measured max 0.057 on
 observations (0.1% of their range) and 1.1e-4 on rewards; the default-settings case
 allows 0.2 / 1e-3 so that a regression in the default model still fails.
 """
@@ -66,7 +67,7 @@ def _random_states(env, n, rng):
     return states
 
 
-SUITE_SOLVER = {"solver_iterations": 100, "ls_iterations": 50}
+SUITE_SOLVER = {"solver_iterations": 100, "ls_iterations": 50, "max_contact_points": 0, "max_geom_pairs": 0}
 
 
 @pytest.mark.parametrize(
