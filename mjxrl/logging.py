@@ -61,6 +61,14 @@ class RunLogger:
                     self._tb.add_scalar(f"seed{r['seed']}/{k}", v, step)
             self._tb.flush()
 
+    def rewrite_last(self, rows: list[dict[str, Any]]) -> None:
+        """Replace the last ``len(rows)`` rows (e.g. after attaching a final evaluation)."""
+        self.rows[-len(rows) :] = rows
+        self._rewrite()
+        if self._tb is not None:
+            for r in rows:
+                self._tb.add_scalar(f"seed{r['seed']}/eval_return", r["eval_return"], int(r["env_steps"]))
+
     def close(self) -> None:
         """Flush and close the TensorBoard writer."""
         if self._tb is not None:

@@ -44,6 +44,7 @@ class TrainConfig:
     checkpoint_every_chunks: int = 1
     eval_envs: int = 16
     eval_every_chunks: int = 0
+    eval_at_end: bool = True
     impl: str = "auto"
 
     def validate(self) -> None:
@@ -404,6 +405,15 @@ def train(
             _progress(rows, iteration, setup, sps, t_loop, steady_from)
         if stop_after_chunks is not None and chunks_done >= stop_after_chunks:
             break
+    if tc.eval_at_end and history and "eval_return" not in history[-1]:
+        last = history[-tc.num_seeds :]
+        _attach_eval(setup, state, last)
+        if verbose:
+            for r in last:
+                print(f"eval seed {int(r['seed'])}: return {r['eval_return']:.2f} +- {r['eval_return_std']:.2f} "
+                      f"({tc.eval_envs} episodes, deterministic policy)", file=sys.stderr, flush=True)
+        if logger is not None:
+            logger.rewrite_last(last)
     if logger is not None:
         logger.close()
         logs.plot_curve(out / "metrics.csv", out / "curve.png", title=tc.env_id)

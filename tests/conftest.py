@@ -26,4 +26,10 @@ SMALL_PPO = {
     "policy_hidden": (16, 16),
     "value_hidden": (32, 32),
 }
-SMALL_TRAIN = {"env_id": "PointMassEasy", "num_envs": 8, "iterations_per_chunk": 2, "total_steps": 640}
+SMALL_TRAIN = {
+    "env_id": "PointMassEasy",
+    "num_envs": 8,
+    "iterations_per_chunk": 2,
+    "total_steps": 640,
+    "eval_at_end": False,
+}

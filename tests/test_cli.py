@@ -35,7 +35,7 @@ def test_unknown_env_and_key_are_clear_errors(capsys):
 def test_train_then_eval(tmp_path, capsys):
     sets = [f"env.{k}={v}" for k, v in SMALL_ENV.items()]
     sets += [f"ppo.{k}={list(v) if isinstance(v, tuple) else v}" for k, v in SMALL_PPO.items()]
-    sets += [f"train.iterations_per_chunk={SMALL_TRAIN['iterations_per_chunk']}"]
+    sets += [f"train.iterations_per_chunk={SMALL_TRAIN['iterations_per_chunk']}", "train.eval_envs=4"]
     args = ["train", "PointMassEasy", "--num-envs", "8", "--total-steps", "640", "--seeds", "2", "--out", str(tmp_path)]
     args += sum((["--set", s] for s in sets), [])
     assert cli.main(args + ["--quiet"]) == 0
@@ -45,6 +45,7 @@ def test_train_then_eval(tmp_path, capsys):
     assert list((tmp_path / "checkpoints").iterdir())
     rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
     assert {r["seed"] for r in rows} == {"0", "1"}
+    assert all(r["eval_return"] not in ("", "nan") for r in rows[-2:]), "final evaluation recorded per seed"
     capsys.readouterr()
     assert cli.main(["eval", str(tmp_path), "--episodes", "4"]) == 0
     out = capsys.readouterr().out

@@ -23,7 +23,7 @@ PPO = {
 
 def _learn(ppo_over, steps):
     cfg = loops.make_config(
-        {"env_id": "PointMassEasy", "num_envs": 32, "total_steps": steps, "seed": 0}, {**PPO, **ppo_over}, ENV
+        {"env_id": "PointMassEasy", "num_envs": 32, "total_steps": steps, "seed": 0, "eval_at_end": False}, {**PPO, **ppo_over}, ENV
     )
     result = loops.train(cfg, verbose=False)
     rets = [r["episode_return"] for r in result.metrics if not np.isnan(r["episode_return"])]
