@@ -176,19 +176,24 @@ def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, itera
 
 
 def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], anchor: bool, ppo_chunks: int,
-        anchor_evals: int, raw_steps: int) -> list[dict[str, Any]]:
-    """Measure every row; anchor and ours side by side per env count."""
+        anchor_evals: int, raw_steps: int, out: str | None = None) -> list[dict[str, Any]]:
+    """Measure every row (PPO rows first); anchor and ours side by side per env count.
+
+    With ``out``, the JSON is rewritten after every row so a run cut short keeps what it measured.
+    """
     if anchor:
         from benchmarks import anchor as anchor_mod
 
         anchor_mod.patch_brax_for_new_jax()
     base = {"device": device_name(), "versions": versions(), "command": " ".join(sys.argv)}
-    rows = []
-    for n in raw_envs:
-        ours = ours_raw_step_rate(n, raw_steps)
-        ref = anchor_mod.anchor_raw_step_rate(n, raw_steps) if anchor else None
-        rows.append(_row(base, "raw_step", n, ours, ref))
-        _print_row(rows[-1])
+    rows: list[dict[str, Any]] = []
+
+    def emit(row):
+        rows.append(row)
+        _print_row(row)
+        if out:
+            _write(out, rows)
+
     for n in ppo_envs:
         ppo_cfg = fit_batch(ppo_cfg, n)
         ours = ours_ppo_rate(n, ppo_cfg, ppo_chunks)
@@ -200,9 +205,20 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
                 n, steps, dict(to_brax(ppo_cfg, n), num_evals=anchor_evals, num_eval_envs=32, num_resets_per_eval=0)
             )
             ref = {k: v for k, v in ref.items() if k != "curve"} | {"curve": ref.get("curve")}
-        rows.append(_row(base, "ppo_train", n, ours, ref, ppo_cfg))
-        _print_row(rows[-1])
+        emit(_row(base, "ppo_train", n, ours, ref, ppo_cfg))
+    for n in raw_envs:
+        ours = ours_raw_step_rate(n, raw_steps)
+        ref = anchor_mod.anchor_raw_step_rate(n, raw_steps) if anchor else None
+        emit(_row(base, "raw_step", n, ours, ref))
     return rows
+
+
+def _write(path: str, rows: list[dict[str, Any]]) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(rows, f, indent=2, default=str)
+    os.replace(tmp, path)
 
 
 def _row(base, kind, n, ours, ref, ppo_cfg=None) -> dict[str, Any]:
@@ -226,7 +242,7 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="JSON file to write")
     on_cpu = jax.devices()[0].platform == "cpu"
-    p.add_argument("--raw-envs", default="64,256,1024" if on_cpu else "256,1024,4096,16384")
+    p.add_argument("--raw-envs", default="64,256,1024" if on_cpu else "2048,256,1024,4096,16384,32768")
     p.add_argument("--ppo-envs", default="64,256,1024" if on_cpu else "2048")
     p.add_argument("--raw-steps", type=int, default=200 if on_cpu else 1000)
     p.add_argument("--ppo-chunks", type=int, default=3, help="timed training iterations (after the first)")
@@ -244,10 +260,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"device: {device_name()} | ppo config: {'cpu-sized' if cpu_config else 'playground'}")
     print(f"{'kind':10s} {'envs':>7}  {'ours steps/s':>12}  {'anchor':>12}  {'ratio':>7}")
     rows = run(ints(args.raw_envs), ints(args.ppo_envs), ppo_cfg, not args.no_anchor, args.ppo_chunks, args.anchor_evals,
-               args.raw_steps)
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(rows, f, indent=2, default=str)
+               args.raw_steps, args.out)
+    _write(args.out, rows)
     print(f"wrote {args.out}")
 
 
