@@ -36,7 +36,7 @@ class TrainConfig:
     env_id: str = "CheetahRun"
     algo: str = "ppo"
     num_envs: int = 128
-    total_steps: int = 1_500_000
+    total_steps: int = 3_000_000
     seed: int = 0
     num_seeds: int = 1
     action_repeat: int = 1
