@@ -10,6 +10,7 @@ checkpoints the whole state and evaluates.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import pathlib
@@ -420,9 +421,15 @@ def train(
     return TrainResult(state, history, out, setup)
 
 
+@functools.lru_cache(maxsize=8)
+def _eval_fn(setup: Setup):
+    # one compiled evaluation per setup (Setup hashes by identity)
+    return jax.jit(lambda learner, key: evaluate(setup, learner, key, setup.config.train.eval_envs))
+
+
 def _attach_eval(setup: Setup, state: TrainState, rows: list[dict[str, Any]]) -> None:
     tc = setup.config.train
-    ev = jax.jit(lambda l, k: evaluate(setup, l, k, tc.eval_envs))
+    ev = _eval_fn(setup)
     for s, row in enumerate(rows):
         learner = state.learner if tc.num_seeds == 1 else jax.tree.map(lambda x: x[s], state.learner)
         ret = np.asarray(ev(learner, jax.random.PRNGKey(10_000 + row["iteration"])))
