@@ -60,7 +60,7 @@ class CheetahRun(core.Env):
         dm_suite.set_solver(spec, config.solver_iterations, config.ls_iterations)
         dm_suite.limit_contacts(spec, config.max_contact_points, config.max_geom_pairs)
         mj_model = spec.compile()
-        self.physics = physics.load(mj_model, n_substeps=1, impl=config.impl)
+        self.physics = physics.load(mj_model, n_substeps=1, impl=config.impl, threads=config.threads)
         limited = mj_model.jnt_limited.astype(bool)
         self._limited = jnp.asarray(limited)
         self._lower = jnp.asarray(mj_model.jnt_range[:, 0])
@@ -90,7 +90,7 @@ class CheetahRun(core.Env):
             return physics.step(self.physics, d, zero), None
 
         data, _ = jax.lax.scan(settle, data, None, length=self.config.settle_steps)
-        data = data.replace(time=jnp.zeros_like(data.time))
+        data = physics.set_state(self.physics, data, time=jnp.zeros(()))
         return self.from_data(data, key)
 
     def from_data(self, data, key: jax.Array) -> core.EnvState:

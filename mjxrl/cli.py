@@ -23,7 +23,13 @@ def _train_parser(sub) -> None:
     p.add_argument("--total-steps", type=int, default=None, help="env steps per seed")
     p.add_argument("--seed", type=int, default=None, help="first seed")
     p.add_argument("--seeds", type=int, default=None, help="number of seeds, run in one vmapped program")
-    p.add_argument("--impl", default=None, help="physics backend: auto | jax")
+    p.add_argument(
+        "--impl",
+        default=None,
+        choices=("auto", "jax", "native", "warp"),
+        help="physics backend: auto (native MuJoCo on a CPU, MJX-JAX on an accelerator) | jax | native | warp",
+    )
+    p.add_argument("--threads", type=int, default=None, help="native physics threads (default 0: every available core)")
     p.add_argument("--out", default=None, help="run folder (default: runs/ENV_ID-TIMESTAMP)")
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR from its last checkpoint")
     p.add_argument(
@@ -46,6 +52,7 @@ def _cmd_train(args) -> int:
         "seed": args.seed,
         "num_seeds": args.seeds,
         "impl": args.impl,
+        "threads": args.threads,
     }
     flags = {k: v for k, v in flags.items() if v is not None}
     sets = loops.parse_set(args.set)

@@ -80,6 +80,7 @@ class EnvConfig:
 
     episode_length: int = 1000
     impl: str = "auto"
+    threads: int = 0
     solver_iterations: int = 100
     ls_iterations: int = 50
 
@@ -88,6 +89,8 @@ class EnvConfig:
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
         physics.resolve_impl(self.impl)
+        if self.threads < 0:
+            raise ValueError(f"threads must be >= 0 (0: every available core), got {self.threads}")
 
 
 class Env(abc.ABC):

@@ -47,6 +47,7 @@ class TrainConfig:
     eval_every_chunks: int = 0
     eval_at_end: bool = True
     impl: str = "auto"
+    threads: int = 0
 
     def validate(self) -> None:
         """Raise ``ValueError`` on values that cannot work."""
@@ -55,8 +56,8 @@ class TrainConfig:
         for name in ("num_envs", "total_steps", "num_seeds", "action_repeat", "checkpoint_every_chunks", "eval_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        if self.iterations_per_chunk < 0 or self.eval_every_chunks < 0:
-            raise ValueError("train.iterations_per_chunk and train.eval_every_chunks must be >= 0")
+        if self.iterations_per_chunk < 0 or self.eval_every_chunks < 0 or self.threads < 0:
+            raise ValueError("train.iterations_per_chunk, train.eval_every_chunks and train.threads must be >= 0")
 
 
 ALGOS = {"ppo": ppo.PPOConfig}
@@ -89,6 +90,8 @@ def make_config(train: dict | None = None, ppo_over: dict | None = None, env: di
     env = dict(env or {})
     if tcfg.impl != "auto" and "impl" not in env:
         env["impl"] = tcfg.impl
+    if tcfg.threads and "threads" not in env:
+        env["threads"] = tcfg.threads
     core.env_config(tcfg.env_id, **env)  # validates the env id and overrides
     return ExperimentConfig(tcfg, pcfg, env)
 

@@ -1,25 +1,44 @@
-"""Physics backends: the only module that calls MJX.
+"""Physics backends: the only module that calls MJX or MuJoCo's stepping.
 
 Env code builds a :class:`Physics` once (static, closed over by jitted code) and then
-uses :func:`reset_data`, :func:`step` and :func:`forward`. After :func:`step` the
-position- and velocity-derived fields (body/site/geom poses, COM velocities, sensors)
-describe the *new* ``qpos``/``qvel``, as after dm_control's legacy step; MJX's own
-``mjx.step`` leaves them one step behind, which would lag every reward and observation
-that reads them.
+uses :func:`reset_data`, :func:`step`, :func:`set_state` and :func:`forward`; it never
+branches on the backend. After :func:`step` the position- and velocity-derived fields
+(body/site/geom poses, COM velocities, sensors) describe the *new* ``qpos``/``qvel``,
+as after dm_control's legacy step; MJX's own ``mjx.step`` leaves them one step behind,
+which would lag every reward and observation that reads them.
+
+Backends (``impl``):
+  * ``jax``: MJX-JAX, any device, differentiable.
+  * ``warp``: MJX-Warp (needs ``warp-lang``); step then a full forward, so a step
+    costs about one extra forward pass to keep the derived fields current.
+  * ``native``: MuJoCo's C engine on the CPU through ``jax.pure_callback``
+    (:mod:`mjxrl.native`); bit-identical to ``mj_step``, not differentiable.
+  * ``auto``: ``native`` when JAX's default device is a CPU, else ``jax``.
+
+Domain randomisation: every function takes ``params``, a mapping from MjModel field
+names (``geom_friction``, ``body_mass``, ``opt.timestep``, ...) to per-simulation
+values of the field's shape; on ``jax``/``warp`` they replace the device model's
+fields (constants derived from them are not recomputed), on ``native`` they are
+per-simulation model fields of the batch (``mj_setConst`` is rerun when needed).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+import importlib.util
+from typing import Any, Literal, Mapping
 
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from mujoco import mjx
 
-Impl = Literal["jax", "auto"]
-VALID_IMPLS = ("jax", "auto")
+from mjxrl import native
+
+Impl = Literal["jax", "warp", "native", "auto"]
+VALID_IMPLS = ("auto", "jax", "native", "warp")
+Params = Mapping[str, jax.Array] | None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -28,15 +47,17 @@ class Physics:
 
     Attributes:
       mj_model: the host MuJoCo model (source of truth for sizes and names).
-      model: the device model (an ``mjx.Model`` for ``impl="jax"``).
+      model: the device model (an ``mjx.Model``) on ``jax``/``warp``; ``None`` on ``native``.
       n_substeps: physics steps per control step.
       impl: the backend actually in use.
+      sim: the native simulator on ``native``, else ``None``.
     """
 
     mj_model: mujoco.MjModel
-    model: mjx.Model
+    model: Any
     n_substeps: int
     impl: str
+    sim: native.Simulator | None = None
 
     @property
     def control_dt(self) -> float:
@@ -44,22 +65,55 @@ class Physics:
         return float(self.mj_model.opt.timestep) * self.n_substeps
 
 
-def resolve_impl(impl: str) -> str:
-    """Map ``auto`` to a concrete backend and reject unknown names."""
+def resolve_impl(impl: str, device: str | None = None) -> str:
+    """Map ``auto`` to a concrete backend; reject unknown or impossible choices.
+
+    Args:
+      impl: one of ``VALID_IMPLS``.
+      device: the JAX platform to run on (default: JAX's default backend).
+    """
     if impl not in VALID_IMPLS:
         raise ValueError(f"unknown physics impl {impl!r}; valid: {', '.join(VALID_IMPLS)}")
-    return "jax"
+    device = device or jax.default_backend()
+    if impl == "auto":
+        return "native" if device == "cpu" else "jax"
+    if impl == "native" and device != "cpu":
+        raise ValueError(
+            f"impl='native' runs MuJoCo's C engine on the CPU, but JAX's default device is {device!r}: "
+            "use impl='jax' (or 'warp') on an accelerator, or JAX_PLATFORMS=cpu to stay on the CPU"
+        )
+    if impl == "warp" and importlib.util.find_spec("warp") is None:
+        raise ValueError("impl='warp' needs MJX-Warp: pip install warp-lang (or use impl='jax')")
+    return impl
 
 
-def load(mj_model: mujoco.MjModel, *, n_substeps: int = 1, impl: str = "auto") -> Physics:
-    """Put a MuJoCo model on the chosen backend."""
+def load(
+    mj_model: mujoco.MjModel,
+    *,
+    n_substeps: int = 1,
+    impl: str = "auto",
+    threads: int = 0,
+    fields: tuple[str, ...] = (),
+) -> Physics:
+    """Put a MuJoCo model on the chosen backend.
+
+    Args:
+      mj_model: the compiled model.
+      n_substeps: physics steps per control step.
+      impl: backend, see the module docstring.
+      threads: native only: CPU threads for batched stepping (0: every available core).
+      fields: native only: MjData fields to carry beyond ``native.DEFAULT_DERIVED``.
+    """
     if n_substeps < 1:
         raise ValueError(f"n_substeps must be >= 1, got {n_substeps}")
     impl = resolve_impl(impl)
     supported = (mujoco.mjtIntegrator.mjINT_EULER, mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
     if mj_model.opt.integrator not in supported:
         raise ValueError(f"integrator {mujoco.mjtIntegrator(mj_model.opt.integrator).name} is not supported; use Euler or implicitfast")
-    model = mjx.put_model(mj_model, impl="jax")
+    if impl == "native":
+        sim = native.Simulator(mj_model, n_substeps, threads, native.DEFAULT_DERIVED + tuple(fields))
+        return Physics(mj_model=mj_model, model=None, n_substeps=n_substeps, impl=impl, sim=sim)
+    model = mjx.put_model(mj_model, impl=impl)
     return Physics(mj_model=mj_model, model=model, n_substeps=n_substeps, impl=impl)
 
 
@@ -69,19 +123,30 @@ def _strip_weak_types(tree):
     return jax.tree.map(lambda x: jnp.asarray(x, dtype=x.dtype) if hasattr(x, "dtype") else x, tree)
 
 
-def _position_velocity(phys: Physics, data: mjx.Data) -> mjx.Data:
-    """Position- and velocity-dependent stages (MuJoCo's ``mj_step1``)."""
+def _model(phys: Physics, params: Params):
+    """The device model with per-simulation fields replaced."""
     m = phys.model
+    for name, value in (params or {}).items():
+        if name.startswith("opt."):
+            m = m.replace(opt=m.opt.replace(**{name[4:]: value}))
+        elif not hasattr(m, name):
+            raise ValueError(f"unknown model field {name!r} in params")
+        else:
+            m = m.replace(**{name: jnp.asarray(value, getattr(m, name).dtype)})
+    return m
+
+
+def _position_velocity(m, data: mjx.Data) -> mjx.Data:
+    """Position- and velocity-dependent stages (MuJoCo's ``mj_step1``)."""
     data = mjx.fwd_position(m, data)
     data = mjx.sensor_pos(m, data)
     data = mjx.fwd_velocity(m, data)
     return mjx.sensor_vel(m, data)
 
 
-def _acceleration_integrate(phys: Physics, data: mjx.Data) -> mjx.Data:
+def _acceleration_integrate(phys: Physics, m, data: mjx.Data) -> mjx.Data:
     """Actuation, acceleration, constraint solve and Euler/implicit integration
     (MuJoCo's ``mj_step2``), reusing the position/velocity stages already in ``data``."""
-    m = phys.model
     data = mjx.fwd_actuation(m, data)
     data = mjx.fwd_acceleration(m, data)
     if data._impl.efc_J.size == 0:  # no constraint rows: the smooth acceleration is final
@@ -94,36 +159,87 @@ def _acceleration_integrate(phys: Physics, data: mjx.Data) -> mjx.Data:
     return mjx.implicit(m, data)
 
 
-def reset_data(phys: Physics, qpos: jax.Array, qvel: jax.Array | None = None) -> mjx.Data:
-    """Fresh data at (qpos, qvel) with every derived field computed (a full forward)."""
-    data = mjx.make_data(phys.model)
+def _mjx_inputs(data, fields: Mapping[str, jax.Array]):
+    return data.replace(**{k: jnp.asarray(v, getattr(data, k).dtype) for k, v in fields.items()})
+
+
+def reset_data(phys: Physics, qpos: jax.Array, qvel: jax.Array | None = None, params: Params = None):
+    """Fresh data (MuJoCo's defaults) at (qpos, qvel) with every derived field computed."""
     qvel = jnp.zeros(phys.mj_model.nv) if qvel is None else qvel
-    data = data.replace(qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32))
-    data = mjx.forward(phys.model, data)
+    fields = {"qpos": jnp.asarray(qpos, jnp.float32), "qvel": jnp.asarray(qvel, jnp.float32)}
+    if phys.impl == "native":
+        return phys.sim.run("forward", phys.sim.default_state(), fields, params or {})
+    m = _model(phys, params)
+    data = mjx.make_data(phys.model if phys.impl == "jax" else phys.mj_model, impl=phys.impl)
+    data = mjx.forward(m, _mjx_inputs(data, fields))
     return _strip_weak_types(data)
 
 
-def forward(phys: Physics, data: mjx.Data) -> mjx.Data:
+def set_state(phys: Physics, data, params: Params = None, **fields: jax.Array):
+    """Overwrite state fields (``time``, ``qpos``, ``qvel``, ``mocap_pos``, ...) and
+    recompute every derived field (a full forward)."""
+    if phys.impl == "native":
+        return phys.sim.run("forward", data.state, fields, params or {})
+    unknown = [k for k in fields if k not in native.STATE_FIELDS]
+    if unknown:
+        raise ValueError(f"cannot set {unknown}; settable state fields: {', '.join(native.STATE_FIELDS)}")
+    return mjx.forward(_model(phys, params), _mjx_inputs(data, fields))
+
+
+def forward(phys: Physics, data, params: Params = None):
     """Full forward dynamics at the current state (no integration)."""
-    return mjx.forward(phys.model, data)
+    if phys.impl == "native":
+        return phys.sim.run("forward", data.state, {}, params or {})
+    return mjx.forward(_model(phys, params), data)
 
 
-def step(phys: Physics, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
+def step(phys: Physics, data, ctrl: jax.Array, params: Params = None, **inputs: jax.Array):
     """Advance one control step (``n_substeps`` physics steps) holding ``ctrl``.
 
-    Each physics step is ``mj_step2`` then ``mj_step1`` (dm_control's legacy order):
-    the same work as one ``mjx.step``, but the derived fields end up describing the new
-    state. ``data`` must come from :func:`reset_data` or :func:`step`.
+    ``inputs`` sets other user inputs for the step (``mocap_pos``, ``mocap_quat``,
+    ``qfrc_applied``, ``xfrc_applied``). On ``jax`` each physics step is ``mj_step2``
+    then ``mj_step1`` (dm_control's legacy order): the same work as one ``mjx.step``,
+    but the derived fields end up describing the new state. ``data`` must come from
+    :func:`reset_data`, :func:`set_state` or :func:`step`.
     """
-    data = data.replace(ctrl=jnp.asarray(ctrl, data.ctrl.dtype))
+    inputs = {"ctrl": ctrl, **inputs}
+    if phys.impl == "native":
+        return phys.sim.run("step", data.state, inputs, params or {})
+    m = _model(phys, params)
+    data = _mjx_inputs(data, inputs)
+    if phys.impl == "warp":
+        for _ in range(phys.n_substeps):
+            data = mjx.step(m, data)
+        return mjx.forward(m, data)
 
     def substep(d, _):
-        return _position_velocity(phys, _acceleration_integrate(phys, d)), None
+        return _position_velocity(m, _acceleration_integrate(phys, m, d)), None
 
     data, _ = jax.lax.scan(substep, data, None, length=phys.n_substeps)
     return data
 
 
-def is_finite(data: mjx.Data) -> jax.Array:
+def is_finite(data) -> jax.Array:
     """True where the integration state holds no NaN/inf."""
     return jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+
+
+def mj_state(phys: Physics, data) -> np.ndarray:
+    """Host copy of the float64 ``mjSTATE_INTEGRATION`` row(s) of ``data`` (leading
+    batch axes kept): exact on ``native``, float32 values widened on ``jax``/``warp``."""
+    if phys.impl == "native":
+        bits = np.ascontiguousarray(np.asarray(data.state))
+        return bits.view(np.float64)
+    lead = tuple(np.shape(data.qpos)[:-1])
+    host = {f: np.asarray(getattr(data, f)) for f in ("time", "qpos", "qvel", "act", "ctrl", "qacc_warmstart", "mocap_pos", "mocap_quat")}
+    size = mujoco.mj_stateSize(phys.mj_model, mujoco.mjtState.mjSTATE_INTEGRATION)
+    rows = np.empty(lead + (size,))
+    d = mujoco.MjData(phys.mj_model)
+    for idx in np.ndindex(*lead):
+        for f, v in host.items():
+            if f == "time":
+                d.time = float(v[idx])
+            else:
+                getattr(d, f)[:] = v[idx]
+        mujoco.mj_getState(phys.mj_model, d, rows[idx], mujoco.mjtState.mjSTATE_INTEGRATION)
+    return rows

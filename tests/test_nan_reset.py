@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxrl import core, loops, wrappers
+from mjxrl import core, loops, physics, wrappers
 from mjxrl.envs import point_mass
 
 from conftest import SMALL_ENV, SMALL_PPO, SMALL_TRAIN
@@ -19,7 +19,8 @@ class NaNPointMass(point_mass.PointMassEasy):
         new = super()._step(state, action)
         poison = (state.t == 2) & (state.task > 0)
         qvel = jnp.where(poison, jnp.nan, new.data.qvel)
-        return new.replace(data=new.data.replace(qvel=qvel), obs={"state": jnp.concatenate([new.data.qpos, qvel])})
+        data = physics.set_state(self.physics, new.data, qvel=qvel)
+        return new.replace(data=data, obs={"state": jnp.concatenate([data.qpos, data.qvel])})
 
     def from_data(self, data, key):
         return super().from_data(data, key).replace(task=data.qpos[0])

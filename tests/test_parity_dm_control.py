@@ -9,6 +9,11 @@ Playground, with
 MJX's contact limits) leave Newton unconverged at some contact events: measured max 0.057 on
 observations (0.1% of their range) and 1.1e-4 on rewards; the default-settings case
 allows 0.2 / 1e-3 so that a regression in the default model still fails.
+
+Every case runs on both backends. ``native`` is float64 like dm_control: with the
+suite solver the difference is the float32 cast of the start state and outputs
+(measured 7.8e-6 on observations, 8e-8 on rewards); with the default solver limits
+it is the same unconverged-Newton difference as MJX (0.057 / 1.1e-4).
 """
 
 from __future__ import annotations
@@ -70,6 +75,7 @@ def _random_states(env, n, rng):
 SUITE_SOLVER = {"solver_iterations": 100, "ls_iterations": 50, "max_contact_points": 0, "max_geom_pairs": 0}
 
 
+@pytest.mark.parametrize("impl", ["native", "jax"])
 @pytest.mark.parametrize(
     "env_id,domain,task,overrides,obs_tol,rew_tol",
     [
@@ -79,8 +85,8 @@ SUITE_SOLVER = {"solver_iterations": 100, "ls_iterations": 50, "max_contact_poin
     ],
     ids=["cheetah-suite-solver", "cheetah-default", "point-mass"],
 )
-def test_parity_with_dm_control(env_id, domain, task, overrides, obs_tol, rew_tol):
-    env = mjxrl.make(env_id, **overrides)
+def test_parity_with_dm_control(env_id, domain, task, overrides, obs_tol, rew_tol, impl):
+    env = mjxrl.make(env_id, impl=impl, **overrides)
     rng = np.random.default_rng(1)
     for qpos, qvel in _random_states(env, 3, rng):
         actions = rng.uniform(-1, 1, (STEPS, env.action_size)).astype(np.float32)

@@ -1,0 +1,197 @@
+"""Native MuJoCo on the CPU, behind JAX: ``mujoco.batch.Batch`` called through
+``jax.pure_callback``.
+
+Only :mod:`mjxrl.physics` uses this module. The physics state travels through JAX as
+:class:`NativeData`: MuJoCo's float64 ``mjSTATE_INTEGRATION`` row stored bit for bit
+as ``uint32`` pairs (JAX runs in float32, and a float32 round trip per step would
+break determinism and exact resets), plus float32 copies of the fields env code reads
+(``qpos``, ``qvel``, ``ctrl``, poses, sensors, ...). Every operation is one callback
+over the whole batch: ``vmap`` (any nesting) is ``vmap_method="broadcast_all"``, and
+the callback flattens the leading axes into the simulations of one ``Batch`` call.
+
+Results are bit-identical to a loop of ``mujoco.mj_step`` over one ``MjData`` per
+simulation (``Batch``'s own guarantee, kept because the rows never leave float64).
+A simulation that diverges is reset by MuJoCo itself (its ``BADQPOS``/``BADQVEL``/
+``BADQACC`` warnings); we report it as NaN instead, so that the auto-reset wrapper
+resets and counts it exactly as on the MJX backends.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import threading
+from typing import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import batch as mj_batch
+
+# MjData fields stored in the integration row that NativeData mirrors in float32.
+STATE_FIELDS = ("time", "qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied")
+# Derived fields carried by default: what the envs read. Physics.load(fields=...) adds more.
+DEFAULT_DERIVED = (
+    "xpos", "xquat", "xmat", "xipos", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat",
+    "sensordata", "subtree_com", "cvel", "qacc", "actuator_force", "ten_length",
+)
+_DIVERGED = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)]
+_STEP_STAGE = int(mujoco.mjtStage.mjSTAGE_VEL)  # derived fields at the new state, as mj_step1
+_FORWARD_STAGE = int(mujoco.mjtStage.mjSTAGE_ACC)  # a full mj_forward
+
+
+class GradientError(TypeError):
+    """Raised when JAX differentiates through native physics."""
+
+
+@struct.dataclass
+class NativeData:
+    """Physics data of the native backend (a leading batch axis once vmapped).
+
+    Attributes:
+      state: the float64 integration row as ``uint32`` pairs, ``(2 * nstate,)``.
+      fields: float32 copies of the state and derived fields, by MjData name; read
+        them as attributes (``data.qpos``). They are outputs: change the state with
+        ``mjxrl.physics.set_state``.
+    """
+
+    state: jax.Array
+    fields: dict[str, jax.Array]
+
+    def __getattr__(self, name: str):
+        try:
+            fields = object.__getattribute__(self, "fields")
+        except AttributeError:  # during construction and unpickling
+            raise AttributeError(name) from None
+        if name in fields:
+            return fields[name]
+        raise AttributeError(
+            f"native physics data carries no field {name!r}; carried: {', '.join(sorted(fields))}. "
+            f"Ask for it with mjxrl.physics.load(..., fields=({name!r},))"
+        )
+
+
+def default_threads() -> int:
+    """The CPU cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        return os.cpu_count() or 1
+
+
+class Simulator:
+    """Host side of one model: ``Batch`` objects by size, the row layout, the ops.
+
+    Hashable by identity so that jitted code can close over it.
+    """
+
+    def __init__(self, mj_model: mujoco.MjModel, n_substeps: int, threads: int, derived: Sequence[str]):
+        if threads < 0:
+            raise ValueError(f"threads must be >= 0 (0: all available cores), got {threads}")
+        self.mj_model = mj_model
+        self.n_substeps = n_substeps
+        self.threads = threads or default_threads()
+        probe = mj_batch.Batch(mj_model, 1, 1)
+        self.nstate = probe.nstate
+        mj_data = mujoco.MjData(mj_model)
+        unknown = [f for f in derived if f not in mj_batch.DATA_FIELDS or f in STATE_FIELDS]
+        if unknown:
+            raise ValueError(f"unknown derived fields {unknown}; valid: {', '.join(sorted(mj_batch.DATA_FIELDS))}")
+        self.derived = tuple(dict.fromkeys(derived))
+        self.shapes = {f: np.shape(getattr(mj_data, f)) for f in STATE_FIELDS + self.derived}
+        mujoco.mj_resetData(mj_model, mj_data)
+        row = np.empty(self.nstate)
+        mujoco.mj_getState(mj_model, mj_data, row, mujoco.mjtState.mjSTATE_INTEGRATION)
+        self.default_row = row
+        self._batches: dict[tuple, tuple[mj_batch.Batch, threading.Lock]] = {}
+        self._cache_lock = threading.Lock()
+
+    # -- JAX side -------------------------------------------------------------------
+
+    def default_state(self) -> jax.Array:
+        """The reset row (``mj_resetData``) as ``uint32`` bits."""
+        return jnp.asarray(self.default_row.view(np.uint32))
+
+    def result_shapes(self) -> NativeData:
+        f32 = jnp.float32
+        fields = {f: jax.ShapeDtypeStruct(s, f32) for f, s in self.shapes.items()}
+        return NativeData(state=jax.ShapeDtypeStruct((2 * self.nstate,), jnp.uint32), fields=fields)
+
+    def run(self, kind: str, state: jax.Array, writes: Mapping[str, jax.Array], params: Mapping[str, jax.Array]) -> NativeData:
+        """One batched op: load rows, write state fields, ``step`` or ``forward``."""
+        for name in writes:
+            if name not in STATE_FIELDS:
+                raise ValueError(f"cannot set {name!r}; settable state fields: {', '.join(STATE_FIELDS)}")
+        wnames, pnames = tuple(sorted(writes)), tuple(sorted(params))
+        wvals = tuple(jnp.asarray(writes[n], jnp.float32) for n in wnames)
+        pvals = tuple(jnp.asarray(params[n], jnp.float32) for n in pnames)
+        return _call(self, (kind, wnames, pnames), state, wvals, pvals)
+
+    # -- host side ------------------------------------------------------------------
+
+    def _batch(self, nsim: int, pnames: tuple[str, ...]) -> tuple[mj_batch.Batch, threading.Lock]:
+        # Batches that write model fields are kept apart from those that don't, so a
+        # call without params never sees another call's randomised model.
+        key = (nsim, pnames)
+        with self._cache_lock:
+            if key not in self._batches:
+                b = mj_batch.Batch(self.mj_model, nsim, self.threads)
+                for f in self.derived:
+                    b.bind(f)
+                for p in pnames:
+                    b.expand(p)
+                self._batches[key] = (b, threading.Lock())
+            return self._batches[key]
+
+    def host_op(self, op: tuple, state: np.ndarray, wvals: tuple, pvals: tuple):
+        kind, wnames, pnames = op
+        lead = state.shape[:-1]
+        n = int(np.prod(lead, dtype=np.int64))
+        rows = np.ascontiguousarray(state, dtype=np.uint32).reshape(n, 2 * self.nstate).view(np.float64)
+        b, lock = self._batch(n, pnames)
+        with lock:
+            b.state[:] = rows
+            for name, value in zip(wnames, wvals):
+                b.bind(name)[:] = np.asarray(value, np.float64).reshape((n,) + self.shapes[name])
+            self._write_params(b, pnames, pvals, n)
+            b.warning[:] = 0  # counters persist per simulation; a row is loaded fresh each call
+            if kind == "step":
+                b.step(nstep=self.n_substeps, stage=_STEP_STAGE)
+            else:
+                b.forward(stage=_FORWARD_STAGE)
+            diverged = b.warning[:, _DIVERGED, 1].sum(axis=1) > 0
+            out_rows = b.state.copy()
+            fields = {f: np.asarray(b.bind(f), np.float32).reshape((n,) + self.shapes[f]) for f in self.shapes}
+        if diverged.any():
+            out_rows[diverged] = np.nan
+            for f in ("qpos", "qvel"):
+                fields[f][diverged] = np.nan
+        out_state = out_rows.view(np.uint32).reshape(lead + (2 * self.nstate,))
+        return NativeData(state=out_state, fields={f: v.reshape(lead + v.shape[1:]) for f, v in fields.items()})
+
+    def _write_params(self, b: mj_batch.Batch, pnames: tuple, pvals: tuple, n: int) -> None:
+        setconst = False
+        for name, value in zip(pnames, pvals):
+            target = b.expand(name)
+            target[:] = np.asarray(value, np.float64).reshape(target.shape)
+            setconst |= name.startswith("opt.") or name in mujoco.MjModel._setconst_inputs
+        if setconst:
+            b.set_const()
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _call(sim: Simulator, op: tuple, state, wvals, pvals):
+    def host(state, wvals, pvals):
+        return sim.host_op(op, np.asarray(state), tuple(map(np.asarray, wvals)), tuple(map(np.asarray, pvals)))
+
+    return jax.pure_callback(host, sim.result_shapes(), state, wvals, pvals, vmap_method="broadcast_all")
+
+
+@_call.defjvp
+def _no_gradient(sim, op, primals, tangents):
+    raise GradientError(
+        "native MuJoCo physics is not differentiable: build the env with impl='jax' "
+        "(MJX-JAX) to take gradients through the simulation"
+    )
