@@ -116,11 +116,11 @@ def _block(tree):
     return jax.tree.map(lambda x: x.block_until_ready() if hasattr(x, "block_until_ready") else x, tree)
 
 
-def ours_raw_step_rate(num_envs: int, steps: int = 1000, seed: int = 0) -> dict[str, float]:
+def ours_raw_step_rate(num_envs: int, steps: int = 1000, seed: int = 0, impl: str = "jax") -> dict[str, float]:
     """mjxrl CheetahRun stepped exactly like :func:`benchmarks.anchor.anchor_raw_step_rate`."""
     import mjxrl
 
-    env = mjxrl.make("CheetahRun", impl="jax")
+    env = mjxrl.make("CheetahRun", impl=impl)
     key, k_reset = jax.random.split(jax.random.PRNGKey(seed))
     state = _block(jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, num_envs)))
     step = jax.vmap(env.step)
@@ -145,11 +145,12 @@ def ours_raw_step_rate(num_envs: int, steps: int = 1000, seed: int = 0) -> dict[
     return {"steps_per_s": num_envs * steps / run_s, "compile_s": compile_s, "run_s": run_s}
 
 
-def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, iterations_per_chunk: int = 1) -> dict[str, float]:
+def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, iterations_per_chunk: int = 1,
+                  impl: str = "jax") -> dict[str, float]:
     """Steady-state env steps/s of mjxrl's training loop and time to the first update."""
     t_start = time.perf_counter()
     cfg = loops.make_config(
-        {"env_id": "CheetahRun", "num_envs": num_envs, "iterations_per_chunk": iterations_per_chunk, "impl": "jax",
+        {"env_id": "CheetahRun", "num_envs": num_envs, "iterations_per_chunk": iterations_per_chunk, "impl": impl,
          "total_steps": 10**12},
         ppo_cfg,
     )
@@ -176,7 +177,7 @@ def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, itera
 
 
 def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], anchor: bool, ppo_chunks: int,
-        anchor_evals: int, raw_steps: int, out: str | None = None) -> list[dict[str, Any]]:
+        anchor_evals: int, raw_steps: int, out: str | None = None, impl: str = "jax") -> list[dict[str, Any]]:
     """Measure every row (PPO rows first); anchor and ours side by side per env count.
 
     With ``out``, the JSON is rewritten after every row so a run cut short keeps what it measured.
@@ -185,7 +186,14 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
         from benchmarks import anchor as anchor_mod
 
         anchor_mod.patch_brax_for_new_jax()
-    base = {"device": device_name(), "versions": versions(), "command": " ".join(sys.argv)}
+    from mjxrl import physics
+
+    impl = physics.resolve_impl(impl)
+    base = {"device": device_name(), "versions": versions(), "command": " ".join(sys.argv), "impl": impl}
+    if impl == "native":
+        from mjxrl import native
+
+        base["threads"] = native.default_threads()
     rows: list[dict[str, Any]] = []
 
     def emit(row):
@@ -196,7 +204,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
 
     for n in ppo_envs:
         ppo_cfg = fit_batch(ppo_cfg, n)
-        ours = ours_ppo_rate(n, ppo_cfg, ppo_chunks)
+        ours = ours_ppo_rate(n, ppo_cfg, ppo_chunks, impl=impl)
         ref = None
         if anchor:
             per_update = ppo_cfg["batch_size"] * ppo_cfg["num_minibatches"] * ppo_cfg["unroll_length"]
@@ -207,7 +215,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
             ref = {k: v for k, v in ref.items() if k != "curve"} | {"curve": ref.get("curve")}
         emit(_row(base, "ppo_train", n, ours, ref, ppo_cfg))
     for n in raw_envs:
-        ours = ours_raw_step_rate(n, raw_steps)
+        ours = ours_raw_step_rate(n, raw_steps, impl=impl)
         ref = anchor_mod.anchor_raw_step_rate(n, raw_steps) if anchor else None
         emit(_row(base, "raw_step", n, ours, ref))
     return rows
@@ -249,6 +257,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--anchor-evals", type=int, default=4, help="Brax num_evals (>= 3) for the anchor's rate")
     p.add_argument("--cpu-config", action="store_true", default=None, help="CPU-sized PPO config on both sides")
     p.add_argument("--no-anchor", action="store_true", help="skip the Playground/Brax side")
+    p.add_argument("--impl", default="jax", help="mjxrl physics backend for our side: jax | native | auto")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override (both sides)")
     args = p.parse_args(argv)
     cpu_config = on_cpu if args.cpu_config is None else args.cpu_config
@@ -260,7 +269,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"device: {device_name()} | ppo config: {'cpu-sized' if cpu_config else 'playground'}")
     print(f"{'kind':10s} {'envs':>7}  {'ours steps/s':>12}  {'anchor':>12}  {'ratio':>7}")
     rows = run(ints(args.raw_envs), ints(args.ppo_envs), ppo_cfg, not args.no_anchor, args.ppo_chunks, args.anchor_evals,
-               args.raw_steps, args.out)
+               args.raw_steps, args.out, args.impl)
     _write(args.out, rows)
     print(f"wrote {args.out}")
 
