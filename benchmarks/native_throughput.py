@@ -7,8 +7,8 @@ the same CPU, in one process, from the same reset states, with random actions:
   (observation, reward and the clock computed in JAX every step, as in training);
 * ``bare``: the reference, a Python loop over ``Batch.step()`` on the same model with
   the same thread count, writing controls each step and computing nothing else; a
-  second reference column steps with ``stage=mjSTAGE_VEL`` (derived fields at the
-  new state, which the env needs for its reward);
+  second reference column steps a persistent batch with ``stage=mjSTAGE_VEL``
+  (derived fields at the new state, which the env needs for its reward);
 * ``jax``: mjxrl's ``CheetahRun`` on ``impl="jax"`` (MJX-JAX), stepped like native.
 
 Usage::
@@ -34,8 +34,8 @@ from benchmarks.train_throughput import _block, _write, device_name, versions
 from mjxrl import native
 
 
-def env_step_rate(impl: str, num_envs: int, steps: int, threads: int, seed: int = 0) -> dict[str, float]:
-    """Steps/s of ``jit(scan(vmap(env.step)))`` with random actions (compile excluded)."""
+def env_step_runner(impl: str, num_envs: int, steps: int, threads: int, seed: int = 0):
+    """A timed runner of ``jit(scan(vmap(env.step)))`` with random actions, and its compile time."""
     env = mjxrl.make("CheetahRun", impl=impl, threads=threads)
     keys = jax.random.split(jax.random.PRNGKey(seed), num_envs)
     state = _block(jax.jit(jax.vmap(env.reset))(keys))
@@ -50,56 +50,77 @@ def env_step_rate(impl: str, num_envs: int, steps: int, threads: int, seed: int 
 
         return jax.lax.scan(body, (state, key), None, length=steps)[0]
 
-    key = jax.random.PRNGKey(seed + 1)
     t = time.perf_counter()
-    compiled = jax.jit(rollout).lower(state, key).compile()
+    compiled = jax.jit(rollout).lower(state, jax.random.PRNGKey(seed + 1)).compile()
     compile_s = time.perf_counter() - t
-    state, key = _block(compiled(state, key))  # warm-up
-    t = time.perf_counter()
-    _block(compiled(state, key))
-    run_s = time.perf_counter() - t
-    return {"steps_per_s": num_envs * steps / run_s, "compile_s": compile_s, "run_s": run_s}
+    carry = [_block(compiled(state, jax.random.PRNGKey(seed + 1)))]  # warm-up
+
+    def run() -> float:
+        t = time.perf_counter()
+        carry[0] = _block(compiled(*carry[0]))
+        return time.perf_counter() - t
+
+    return run, compile_s
 
 
-def bare_batch_rate(num_envs: int, steps: int, threads: int, stage: int, seed: int = 0) -> dict[str, float]:
-    """Steps/s of a bare ``Batch.step`` loop on the same model and start states."""
+def bare_batch_runner(num_envs: int, steps: int, threads: int, stage: int, persistent: bool, seed: int = 0):
+    """A timed runner of a bare ``Batch.step`` loop on the same model and start states."""
     env = mjxrl.make("CheetahRun", impl="native", threads=threads)
     start = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), num_envs)).data
-    b = mj_batch.Batch(env.physics.mj_model, num_envs, env.physics.sim.threads)
+    b = mj_batch.Batch(env.physics.mj_model, num_envs, env.physics.sim.threads, persistent=persistent)
     b.state[:] = np.asarray(start.state).view(np.float64)
+    for f in native.DEFAULT_DERIVED:  # the same outputs copied out as native
+        b.bind(f)
     ctrl = b.bind("ctrl")
     actions = np.random.default_rng(seed).uniform(-1, 1, (steps, num_envs, env.action_size))
-    for a in actions[: max(1, steps // 10)]:  # warm-up: thread pool, caches
-        ctrl[:] = a
-        b.step(stage=stage)
-    t = time.perf_counter()
-    for a in actions:
-        ctrl[:] = a
-        b.step(stage=stage)
-    run_s = time.perf_counter() - t
-    return {"steps_per_s": num_envs * steps / run_s, "run_s": run_s}
+
+    def run() -> float:
+        t = time.perf_counter()
+        for a in actions:
+            ctrl[:] = a
+            b.step(stage=stage)
+        return time.perf_counter() - t
+
+    run()  # warm-up: thread pool, caches
+    return run
 
 
-def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: bool) -> dict[str, Any]:
-    """One row: native, both bare references and (optionally) MJX-JAX at ``num_envs``."""
+def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: bool, rounds: int) -> dict[str, Any]:
+    """One row at ``num_envs``: native, bare references and (optionally) MJX-JAX.
+
+    The runners alternate for ``rounds`` rounds (this CPU's speed drifts by tens of
+    percent between seconds); ratios are the medians of per-round ratios.
+    """
     threads = threads or native.default_threads()
-    row: dict[str, Any] = {"kind": "raw_step", "impl": "native", "num_envs": num_envs, "threads": threads}
-    ours = env_step_rate("native", num_envs, steps, threads)
-    bare = bare_batch_rate(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_NONE))
-    bare_vel = bare_batch_rate(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_VEL))
-    row.update(
-        ours_steps_per_s=ours["steps_per_s"],
-        reference_steps_per_s=bare["steps_per_s"],
-        ratio=ours["steps_per_s"] / bare["steps_per_s"],
-        reference="mujoco.batch.Batch.step() loop, same model, same threads",
-        reference_vel_steps_per_s=bare_vel["steps_per_s"],
-        ratio_vs_reference_vel=ours["steps_per_s"] / bare_vel["steps_per_s"],
-        native_compile_s=ours["compile_s"],
-    )
+    ours, compile_s = env_step_runner("native", num_envs, steps, threads)
+    runners = {
+        "native": ours,
+        "bare": bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_NONE), persistent=False),
+        "bare_vel": bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_VEL), persistent=True),
+    }
+    times: dict[str, list[float]] = {k: [] for k in runners}
+    for _ in range(rounds):
+        for k, run in runners.items():
+            times[k].append(run())
+    rate = {k: num_envs * steps / float(np.median(v)) for k, v in times.items()}
+    per_round = lambda ref: float(np.median(np.asarray(times[ref]) / np.asarray(times["native"])))  # noqa: E731
+    row: dict[str, Any] = {
+        "kind": "raw_step", "impl": "native", "num_envs": num_envs, "threads": threads, "rounds": rounds,
+        "ours_steps_per_s": rate["native"],
+        "reference_steps_per_s": rate["bare"],
+        "ratio": per_round("bare"),
+        "reference": "mujoco.batch.Batch(nthread=threads).step() loop, same model and start states",
+        "reference_vel_steps_per_s": rate["bare_vel"],
+        "ratio_vs_reference_vel": per_round("bare_vel"),
+        "reference_vel": "persistent Batch.step(stage=mjSTAGE_VEL): derived fields at the new state, as native",
+        "native_compile_s": compile_s,
+        "times_s": times,
+    }
     if with_jax:
-        mjx_jax = env_step_rate("jax", num_envs, jax_steps, threads)
-        row.update(jax_steps_per_s=mjx_jax["steps_per_s"], jax_compile_s=mjx_jax["compile_s"],
-                   ratio_vs_jax=ours["steps_per_s"] / mjx_jax["steps_per_s"])
+        jax_run, jax_compile = env_step_runner("jax", num_envs, jax_steps, threads)
+        jax_run()
+        jax_rate = num_envs * jax_steps / min(jax_run() for _ in range(2))
+        row.update(jax_steps_per_s=jax_rate, jax_compile_s=jax_compile, ratio_vs_jax=rate["native"] / jax_rate)
     return row
 
 
@@ -120,13 +141,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=300, help="timed steps per native/bare measurement")
     p.add_argument("--jax-steps", type=int, default=50, help="timed steps per MJX-JAX measurement")
     p.add_argument("--no-jax", action="store_true", help="skip the MJX-JAX column")
+    p.add_argument("--rounds", type=int, default=5, help="alternating timing rounds per row")
     args = p.parse_args(argv)
     base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.native_throughput"] + sys.argv[1:])}
     print(f"device: {base['device']}")
     print(f"{'envs':>6} {'thr':>4} {'native':>11} {'bare':>11} {'ratio':>7} {'bare+vel':>11} {'ratio':>7} {'mjx-jax':>10} {'native/jax':>8}")
     rows = []
     for n in [int(x) for x in args.envs.split(",") if x]:
-        rows.append(dict(base, **measure(n, args.steps, args.jax_steps, args.threads, not args.no_jax)))
+        rows.append(dict(base, **measure(n, args.steps, args.jax_steps, args.threads, not args.no_jax, args.rounds)))
         _print_row(rows[-1])
         _write(args.out, rows)
     print(f"wrote {args.out}")

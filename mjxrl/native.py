@@ -30,9 +30,13 @@ import numpy as np
 from flax import struct
 from mujoco import batch as mj_batch
 
-# MjData fields stored in the integration row that NativeData mirrors in float32.
+# MjData fields of the integration row that physics.set_state / step inputs may write.
 STATE_FIELDS = ("time", "qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied")
-# Derived fields carried by default: what the envs read. Physics.load(fields=...) adds more.
+# The ones NativeData always mirrors in float32 (the others only on request).
+MIRRORED = ("time", "qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat")
+# Derived fields carried when an env does not name its own. Every carried field is
+# copied out of MuJoCo and through JAX each step, so envs name just what they read
+# (physics.load(fields=...)): on the cheetah at 1024 envs the default set costs ~15%.
 DEFAULT_DERIVED = (
     "xpos", "xquat", "xmat", "xipos", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat",
     "sensordata", "subtree_com", "cvel", "qacc", "actuator_force", "ten_length",
@@ -96,11 +100,20 @@ class Simulator:
         probe = mj_batch.Batch(mj_model, 1, 1)
         self.nstate = probe.nstate
         mj_data = mujoco.MjData(mj_model)
-        unknown = [f for f in derived if f not in mj_batch.DATA_FIELDS or f in STATE_FIELDS]
+        unknown = [f for f in derived if f not in mj_batch.DATA_FIELDS or f in MIRRORED]
         if unknown:
             raise ValueError(f"unknown derived fields {unknown}; valid: {', '.join(sorted(mj_batch.DATA_FIELDS))}")
         self.derived = tuple(dict.fromkeys(derived))
-        self.shapes = {f: np.shape(getattr(mj_data, f)) for f in STATE_FIELDS + self.derived}
+        self.shapes = {f: np.shape(getattr(mj_data, f)) for f in STATE_FIELDS}
+        self.carried = MIRRORED + self.derived
+        self.shapes.update({f: np.shape(getattr(mj_data, f)) for f in self.carried})
+        # every float32 field travels packed in one array: one callback output, not dozens
+        self.layout, offset = {}, 0
+        for f in self.carried:
+            size = int(np.prod(self.shapes[f], dtype=np.int64))
+            self.layout[f] = (offset, size)
+            offset += size
+        self.packed_size = offset
         mujoco.mj_resetData(mj_model, mj_data)
         row = np.empty(self.nstate)
         mujoco.mj_getState(mj_model, mj_data, row, mujoco.mjtState.mjSTATE_INTEGRATION)
@@ -114,31 +127,42 @@ class Simulator:
         """The reset row (``mj_resetData``) as ``uint32`` bits."""
         return jnp.asarray(self.default_row.view(np.uint32))
 
-    def result_shapes(self) -> NativeData:
-        f32 = jnp.float32
-        fields = {f: jax.ShapeDtypeStruct(s, f32) for f, s in self.shapes.items()}
-        return NativeData(state=jax.ShapeDtypeStruct((2 * self.nstate,), jnp.uint32), fields=fields)
+    def result_shapes(self) -> tuple[jax.ShapeDtypeStruct, jax.ShapeDtypeStruct]:
+        return (jax.ShapeDtypeStruct((2 * self.nstate,), jnp.uint32), jax.ShapeDtypeStruct((self.packed_size,), jnp.float32))
+
+    def unpack(self, state: jax.Array, packed: jax.Array) -> NativeData:
+        fields = {f: packed[o : o + n].reshape(self.shapes[f]) for f, (o, n) in self.layout.items()}
+        return NativeData(state=state, fields=fields)
 
     def run(self, kind: str, state: jax.Array, writes: Mapping[str, jax.Array], params: Mapping[str, jax.Array]) -> NativeData:
         """One batched op: load rows, write state fields, ``step`` or ``forward``."""
         for name in writes:
             if name not in STATE_FIELDS:
                 raise ValueError(f"cannot set {name!r}; settable state fields: {', '.join(STATE_FIELDS)}")
+        for name, value in writes.items():
+            if jnp.shape(value) != self.shapes[name]:
+                raise ValueError(
+                    f"{name} must have shape {self.shapes[name]} (one simulation), got {jnp.shape(value)}; "
+                    "batch with jax.vmap"
+                )
         wnames, pnames = tuple(sorted(writes)), tuple(sorted(params))
         wvals = tuple(jnp.asarray(writes[n], jnp.float32) for n in wnames)
         pvals = tuple(jnp.asarray(params[n], jnp.float32) for n in pnames)
-        return _call(self, (kind, wnames, pnames), state, wvals, pvals)
+        return self.unpack(*_call(self, (kind, wnames, pnames), state, wvals, pvals))
 
     # -- host side ------------------------------------------------------------------
 
-    def _batch(self, nsim: int, pnames: tuple[str, ...]) -> tuple[mj_batch.Batch, threading.Lock]:
+    def _batch(self, kind: str, nsim: int, pnames: tuple[str, ...]) -> tuple[mj_batch.Batch, threading.Lock]:
         # Batches that write model fields are kept apart from those that don't, so a
-        # call without params never sees another call's randomised model.
-        key = (nsim, pnames)
+        # call without params never sees another call's randomised model. Steps get
+        # their own persistent batch: when a row comes back unchanged, the next step
+        # continues from the position/velocity stages of the last one instead of
+        # recomputing them (measured: 1.4x on the cheetah, benchmarks/NOTES.md).
+        key = (kind, nsim, pnames)
         with self._cache_lock:
             if key not in self._batches:
-                b = mj_batch.Batch(self.mj_model, nsim, self.threads)
-                for f in self.derived:
+                b = mj_batch.Batch(self.mj_model, nsim, self.threads, persistent=kind == "step")
+                for f in self.carried:
                     b.bind(f)
                 for p in pnames:
                     b.expand(p)
@@ -150,7 +174,7 @@ class Simulator:
         lead = state.shape[:-1]
         n = int(np.prod(lead, dtype=np.int64))
         rows = np.ascontiguousarray(state, dtype=np.uint32).reshape(n, 2 * self.nstate).view(np.float64)
-        b, lock = self._batch(n, pnames)
+        b, lock = self._batch(kind, n, pnames)
         with lock:
             b.state[:] = rows
             for name, value in zip(wnames, wvals):
@@ -163,13 +187,15 @@ class Simulator:
                 b.forward(stage=_FORWARD_STAGE)
             diverged = b.warning[:, _DIVERGED, 1].sum(axis=1) > 0
             out_rows = b.state.copy()
-            fields = {f: np.asarray(b.bind(f), np.float32).reshape((n,) + self.shapes[f]) for f in self.shapes}
+            packed = np.empty((n, self.packed_size), np.float32)
+            for f, (o, size) in self.layout.items():
+                packed[:, o : o + size] = b.bind(f).reshape(n, size)
         if diverged.any():
             out_rows[diverged] = np.nan
             for f in ("qpos", "qvel"):
-                fields[f][diverged] = np.nan
-        out_state = out_rows.view(np.uint32).reshape(lead + (2 * self.nstate,))
-        return NativeData(state=out_state, fields={f: v.reshape(lead + v.shape[1:]) for f, v in fields.items()})
+                o, size = self.layout[f]
+                packed[diverged, o : o + size] = np.nan
+        return out_rows.view(np.uint32).reshape(lead + (2 * self.nstate,)), packed.reshape(lead + (self.packed_size,))
 
     def _write_params(self, b: mj_batch.Batch, pnames: tuple, pvals: tuple, n: int) -> None:
         setconst = False

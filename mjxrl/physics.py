@@ -93,7 +93,7 @@ def load(
     n_substeps: int = 1,
     impl: str = "auto",
     threads: int = 0,
-    fields: tuple[str, ...] = (),
+    fields: tuple[str, ...] | None = None,
 ) -> Physics:
     """Put a MuJoCo model on the chosen backend.
 
@@ -102,7 +102,9 @@ def load(
       n_substeps: physics steps per control step.
       impl: backend, see the module docstring.
       threads: native only: CPU threads for batched stepping (0: every available core).
-      fields: native only: MjData fields to carry beyond ``native.DEFAULT_DERIVED``.
+      fields: native only: the derived MjData fields the env reads (``sensordata``,
+        ``site_xpos``, ...; default ``native.DEFAULT_DERIVED``). ``time``, ``qpos``,
+        ``qvel``, ``act``, ``ctrl`` and the mocap poses are always carried.
     """
     if n_substeps < 1:
         raise ValueError(f"n_substeps must be >= 1, got {n_substeps}")
@@ -111,7 +113,7 @@ def load(
     if mj_model.opt.integrator not in supported:
         raise ValueError(f"integrator {mujoco.mjtIntegrator(mj_model.opt.integrator).name} is not supported; use Euler or implicitfast")
     if impl == "native":
-        sim = native.Simulator(mj_model, n_substeps, threads, native.DEFAULT_DERIVED + tuple(fields))
+        sim = native.Simulator(mj_model, n_substeps, threads, native.DEFAULT_DERIVED if fields is None else tuple(fields))
         return Physics(mj_model=mj_model, model=None, n_substeps=n_substeps, impl=impl, sim=sim)
     model = mjx.put_model(mj_model, impl=impl)
     return Physics(mj_model=mj_model, model=model, n_substeps=n_substeps, impl=impl)

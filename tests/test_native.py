@@ -41,31 +41,43 @@ def _loop_reference(phys, rows, ctrls):
     return out, sensors
 
 
-def _native_rollout(env, keys, ctrls):
-    def run(keys, ctrls):
-        data = jax.vmap(env.reset)(keys).data
-
+def _native_steps(env, data, ctrls):
+    def run(data, ctrls):
         def body(d, u):
             d = jax.vmap(lambda d, u: physics.step(env.physics, d, u))(d, u)
             return d, (d.state, d.sensordata)
 
-        return data, jax.lax.scan(body, data, ctrls)[1]
+        return jax.lax.scan(body, data, ctrls)
 
-    return jax.jit(run)(keys, ctrls)
+    return jax.jit(run)(data, ctrls)
+
+
+def _native_rollout(env, keys, ctrls):
+    data = jax.jit(jax.vmap(env.reset))(keys).data
+    return data, _native_steps(env, data, ctrls)[1]
+
+
+def _check_against_loop(env, start, ctrls):
+    end, (states, sensors) = _native_steps(env, start, ctrls)
+    ref_rows, ref_sensors = _loop_reference(env.physics, physics.mj_state(env.physics, start), ctrls.astype(np.float64))
+    ours = np.ascontiguousarray(np.asarray(states)).view(np.float64)
+    assert np.array_equal(ours, ref_rows), f"max diff {np.abs(ours - ref_rows).max()}"
+    assert np.array_equal(np.asarray(sensors), ref_sensors)
+    assert np.ptp(ref_rows[:, :, 1]) > 1e-2, "the rollout must move"
+    return end
 
 
 def test_native_is_bit_identical_to_an_mj_step_loop():
     env = mjxrl.make("CheetahRun", impl="native", settle_steps=20)
     n, steps = 5, 30
     keys = jax.random.split(jax.random.key(0), n)
-    ctrls = np.asarray(jax.random.uniform(jax.random.key(1), (steps, n, env.action_size), minval=-1, maxval=1))
-    start, (states, sensors) = _native_rollout(env, keys, ctrls)
-    start_rows = physics.mj_state(env.physics, start)
-    ref_rows, ref_sensors = _loop_reference(env.physics, start_rows, ctrls.astype(np.float64))
-    ours = np.ascontiguousarray(np.asarray(states)).view(np.float64)
-    assert np.array_equal(ours, ref_rows), f"max diff {np.abs(ours - ref_rows).max()}"
-    assert np.array_equal(np.asarray(sensors), ref_sensors)
-    assert np.ptp(ref_rows[:, :, 1]) > 1e-2, "the rollout must move"
+    ctrls = np.asarray(jax.random.uniform(jax.random.key(1), (2, steps, n, env.action_size), minval=-1, maxval=1))
+    data = jax.jit(jax.vmap(env.reset))(keys).data
+    data = _check_against_loop(env, data, ctrls[0])
+    # a write between steps (as a reset or a pinned joint does) must be seen by the next step
+    kick = jax.random.normal(jax.random.key(2), (n, env.physics.mj_model.nv))
+    data = jax.vmap(lambda d, v: physics.set_state(env.physics, d, qvel=d.qvel + v))(data, kick)
+    _check_against_loop(env, data, ctrls[1])
 
 
 def test_native_thread_count_does_not_change_results():
@@ -133,6 +145,8 @@ def test_missing_field_error_says_how_to_carry_it():
         data.efc_force
     extra = physics.load(env.physics.mj_model, impl="native", fields=("qfrc_bias",))
     assert physics.reset_data(extra, jnp.zeros(2)).qfrc_bias.shape == (2,)
+    with pytest.raises(ValueError, match="unknown derived fields"):
+        physics.load(env.physics.mj_model, impl="native", fields=("qpso",))
 
 
 @pytest.mark.parametrize("impl", ["native", "jax"])
