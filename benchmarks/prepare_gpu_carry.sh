@@ -5,8 +5,8 @@ set -euo pipefail
 ../shared/device/fetch-wheels mujoco mujoco-core mujoco-studio glfw pyopengl mujoco-mjx brax jaxopt ml-collections \
   tensorboardx trimesh playground mediapy lxml
 src=$(python3 -c "import importlib.util as u; print(list(u.find_spec('dm_control').submodule_search_locations)[0])")
-rm -rf .whl_extra && mkdir -p .whl_extra/dm_control/suite && touch .whl_extra/dm_control/__init__.py
+rm -f .whl/mjxrl-*.whl; rm -rf .whl_extra && mkdir -p .whl_extra/dm_control/suite && touch .whl_extra/dm_control/__init__.py
 cp "$src"/suite/*.xml .whl_extra/dm_control/suite/ && cp -r "$src"/suite/common .whl_extra/dm_control/suite/
-rm -rf .whl_extra/dm_control/suite/common/__pycache__ .whl_extra/dm_control/suite/common/*.py
+rm -f .whl/mjxrl-*.whl; rm -rf .whl_extra/dm_control/suite/common/__pycache__ .whl_extra/dm_control/suite/common/*.py
 grep -qx "/.whl_extra/" .git/info/exclude || echo "/.whl_extra/" >> .git/info/exclude
 du -sh .whl .whl_extra

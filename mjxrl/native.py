@@ -41,7 +41,8 @@ DEFAULT_DERIVED = (
     "xpos", "xquat", "xmat", "xipos", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat",
     "sensordata", "subtree_com", "cvel", "qacc", "actuator_force", "ten_length",
 )
-_DIVERGED = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)]
+_DIVERGED = slice(int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQACC) + 1)
+assert _DIVERGED.stop - _DIVERGED.start == 3, "BADQPOS, BADQVEL, BADQACC are adjacent in mjtWarning"
 _STEP_STAGE = int(mujoco.mjtStage.mjSTAGE_VEL)  # derived fields at the new state, as mj_step1
 _FORWARD_STAGE = int(mujoco.mjtStage.mjSTAGE_ACC)  # a full mj_forward
 
@@ -98,7 +99,16 @@ class Simulator:
         self.n_substeps = n_substeps
         self.threads = threads or default_threads()
         probe = mj_batch.Batch(mj_model, 1, 1)
-        self.nstate = probe.nstate
+        # Applied forces (qfrc_applied, xfrc_applied: 6 per body) are most of the row and
+        # almost always zero; they are per-step inputs rather than carried state, so every
+        # step moves half the bytes (the copies through JAX dominate on many cores).
+        q_off, q_size = probe._component(mujoco.mjtState.mjSTATE_QFRC_APPLIED)
+        x_off, x_size = probe._component(mujoco.mjtState.mjSTATE_XFRC_APPLIED)
+        if x_off != q_off + q_size:
+            raise AssertionError("mjSTATE_QFRC_APPLIED and mjSTATE_XFRC_APPLIED are expected to be adjacent")
+        self.cut = (q_off, x_off + x_size)
+        self.full_nstate = probe.nstate
+        self.nstate = probe.nstate - (self.cut[1] - self.cut[0])
         mj_data = mujoco.MjData(mj_model)
         unknown = [f for f in derived if f not in mj_batch.DATA_FIELDS or f in MIRRORED]
         if unknown:
@@ -115,11 +125,22 @@ class Simulator:
             offset += size
         self.packed_size = offset
         mujoco.mj_resetData(mj_model, mj_data)
-        row = np.empty(self.nstate)
+        row = np.empty(self.full_nstate)
         mujoco.mj_getState(mj_model, mj_data, row, mujoco.mjtState.mjSTATE_INTEGRATION)
-        self.default_row = row
+        self.default_row = self.carry_rows(row[None])[0]
         self._batches: dict[tuple, tuple[mj_batch.Batch, threading.Lock]] = {}
         self._cache_lock = threading.Lock()
+
+    def carry_rows(self, full: np.ndarray) -> np.ndarray:
+        """Full ``mjSTATE_INTEGRATION`` rows -> the carried rows (applied forces dropped)."""
+        a, z = self.cut
+        return np.concatenate([full[..., :a], full[..., z:]], axis=-1)
+
+    def full_rows(self, carried: np.ndarray) -> np.ndarray:
+        """Carried rows -> full ``mjSTATE_INTEGRATION`` rows (applied forces zero)."""
+        a, z = self.cut
+        zeros = np.zeros(carried.shape[:-1] + (z - a,), carried.dtype)
+        return np.concatenate([carried[..., :a], zeros, carried[..., a:]], axis=-1)
 
     # -- JAX side -------------------------------------------------------------------
 
@@ -175,8 +196,12 @@ class Simulator:
         n = int(np.prod(lead, dtype=np.int64))
         rows = np.ascontiguousarray(state, dtype=np.uint32).reshape(n, 2 * self.nstate).view(np.float64)
         b, lock = self._batch(kind, n, pnames)
+        a, z = self.cut
         with lock:
-            b.state[:] = rows
+            full = b.state
+            full[:, :a] = rows[:, :a]
+            full[:, a:z] = 0.0  # applied forces: zero unless this call's inputs set them
+            full[:, z:] = rows[:, a:]
             for name, value in zip(wnames, wvals):
                 b.bind(name)[:] = np.asarray(value, np.float64).reshape((n,) + self.shapes[name])
             self._write_params(b, pnames, pvals, n)
@@ -185,8 +210,8 @@ class Simulator:
                 b.step(nstep=self.n_substeps, stage=_STEP_STAGE)
             else:
                 b.forward(stage=_FORWARD_STAGE)
-            diverged = b.warning[:, _DIVERGED, 1].sum(axis=1) > 0
-            out_rows = b.state.copy()
+            diverged = b.warning[:, _DIVERGED, 1].any(axis=1)
+            out_rows = np.concatenate([full[:, :a], full[:, z:]], axis=1)
             packed = np.empty((n, self.packed_size), np.float32)
             for f, (o, size) in self.layout.items():
                 packed[:, o : o + size] = b.bind(f).reshape(n, size)

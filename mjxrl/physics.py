@@ -199,15 +199,21 @@ def step(phys: Physics, data, ctrl: jax.Array, params: Params = None, **inputs: 
     """Advance one control step (``n_substeps`` physics steps) holding ``ctrl``.
 
     ``inputs`` sets other user inputs for the step (``mocap_pos``, ``mocap_quat``,
-    ``qfrc_applied``, ``xfrc_applied``). On ``jax`` each physics step is ``mj_step2``
+    ``qfrc_applied``, ``xfrc_applied``); the applied forces hold for this step only
+    (zero unless given), mocap poses persist. On ``jax`` each physics step is ``mj_step2``
     then ``mj_step1`` (dm_control's legacy order): the same work as one ``mjx.step``,
     but the derived fields end up describing the new state. ``data`` must come from
     :func:`reset_data`, :func:`set_state` or :func:`step`.
     """
     inputs = {"ctrl": ctrl, **inputs}
+    unknown = [k for k in inputs if k not in ("ctrl", "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied")]
+    if unknown:
+        raise ValueError(f"unknown step inputs {unknown}; valid: ctrl, mocap_pos, mocap_quat, qfrc_applied, xfrc_applied")
     if phys.impl == "native":
         return phys.sim.run("step", data.state, inputs, params or {})
     m = _model(phys, params)
+    for name in ("qfrc_applied", "xfrc_applied"):  # per-step inputs on every backend
+        inputs.setdefault(name, jnp.zeros_like(getattr(data, name)))
     data = _mjx_inputs(data, inputs)
     if phys.impl == "warp":
         for _ in range(phys.n_substeps):
@@ -231,7 +237,7 @@ def mj_state(phys: Physics, data) -> np.ndarray:
     batch axes kept): exact on ``native``, float32 values widened on ``jax``/``warp``."""
     if phys.impl == "native":
         bits = np.ascontiguousarray(np.asarray(data.state))
-        return bits.view(np.float64)
+        return phys.sim.full_rows(bits.view(np.float64))
     lead = tuple(np.shape(data.qpos)[:-1])
     host = {f: np.asarray(getattr(data, f)) for f in ("time", "qpos", "qvel", "act", "ctrl", "qacc_warmstart", "mocap_pos", "mocap_quat")}
     size = mujoco.mj_stateSize(phys.mj_model, mujoco.mjtState.mjSTATE_INTEGRATION)

@@ -45,7 +45,7 @@ def _native_steps(env, data, ctrls):
     def run(data, ctrls):
         def body(d, u):
             d = jax.vmap(lambda d, u: physics.step(env.physics, d, u))(d, u)
-            return d, (d.state, d.sensordata)
+            return d, d
 
         return jax.lax.scan(body, data, ctrls)
 
@@ -58,11 +58,11 @@ def _native_rollout(env, keys, ctrls):
 
 
 def _check_against_loop(env, start, ctrls):
-    end, (states, sensors) = _native_steps(env, start, ctrls)
+    end, datas = _native_steps(env, start, ctrls)
     ref_rows, ref_sensors = _loop_reference(env.physics, physics.mj_state(env.physics, start), ctrls.astype(np.float64))
-    ours = np.ascontiguousarray(np.asarray(states)).view(np.float64)
+    ours = physics.mj_state(env.physics, datas)
     assert np.array_equal(ours, ref_rows), f"max diff {np.abs(ours - ref_rows).max()}"
-    assert np.array_equal(np.asarray(sensors), ref_sensors)
+    assert np.array_equal(np.asarray(datas.sensordata), ref_sensors)
     assert np.ptp(ref_rows[:, :, 1]) > 1e-2, "the rollout must move"
     return end
 
@@ -87,7 +87,7 @@ def test_native_thread_count_does_not_change_results():
     for threads in (1, 2):
         env = mjxrl.make("CheetahRun", impl="native", threads=threads, settle_steps=5)
         assert env.physics.sim.threads == threads
-        results.append(np.asarray(_native_rollout(env, keys, ctrls)[1][0]))
+        results.append(np.asarray(_native_rollout(env, keys, ctrls)[1].state))
     assert np.array_equal(results[0], results[1])
 
 
@@ -219,3 +219,18 @@ def test_set_state_updates_derived_fields():
         mass = env.physics.mj_model.geom("pointmass").id
         np.testing.assert_allclose(np.asarray(data.geom_xpos[mass, :2]), [0.1, -0.2], atol=1e-6)
         assert float(data.time) == 0.0
+
+
+def test_applied_forces_act_for_one_step_on_every_backend():
+    out = {}
+    for impl in ("native", "jax"):
+        env = mjxrl.make("PointMassEasy", impl=impl, **SMALL_ENV)
+        data = physics.reset_data(env.physics, jnp.zeros(2))
+        pushed = physics.step(env.physics, data, jnp.zeros(2), qfrc_applied=jnp.array([1.0, 0.0]))
+        coast = physics.step(env.physics, pushed, jnp.zeros(2))
+        out[impl] = np.stack([np.asarray(pushed.qvel), np.asarray(coast.qvel)])
+    assert out["native"][0, 0] > 0 and out["native"][0, 1] == 0
+    assert out["native"][1, 0] <= out["native"][0, 0], "no force on the step after"
+    np.testing.assert_allclose(out["native"], out["jax"], rtol=1e-4, atol=1e-7)
+    with pytest.raises(ValueError, match="unknown step inputs"):
+        physics.step(env.physics, data, jnp.zeros(2), qfrc=jnp.zeros(2))
