@@ -31,7 +31,7 @@ from mujoco import batch as mj_batch
 
 import mjxrl
 from benchmarks.train_throughput import _block, _write, device_name, versions
-from mjxrl import native
+from mjxrl import native, physics
 
 
 def env_step_runner(impl: str, num_envs: int, steps: int, threads: int, seed: int = 0):
@@ -68,7 +68,7 @@ def bare_batch_runner(num_envs: int, steps: int, threads: int, stage: int, persi
     env = mjxrl.make("CheetahRun", impl="native", threads=threads)
     start = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), num_envs)).data
     b = mj_batch.Batch(env.physics.mj_model, num_envs, env.physics.sim.threads, persistent=persistent)
-    b.state[:] = np.asarray(start.state).view(np.float64)
+    b.state[:] = physics.mj_state(env.physics, start)
     for f in native.DEFAULT_DERIVED:  # the same outputs copied out as native
         b.bind(f)
     ctrl = b.bind("ctrl")
