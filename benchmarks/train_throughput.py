@@ -205,6 +205,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
     for n in ppo_envs:
         ppo_cfg = fit_batch(ppo_cfg, n)
         ours = ours_ppo_rate(n, ppo_cfg, ppo_chunks, impl=impl)
+        print(f"  ours at {n} envs: {ours['steps_per_s']:,.0f} steps/s ({ours['measured_steps']:,} timed steps)", flush=True)
         ref = None
         if anchor:
             per_update = ppo_cfg["batch_size"] * ppo_cfg["num_minibatches"] * ppo_cfg["unroll_length"]
@@ -256,6 +257,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--ppo-chunks", type=int, default=3, help="timed training iterations (after the first)")
     p.add_argument("--anchor-evals", type=int, default=4, help="Brax num_evals (>= 3) for the anchor's rate")
     p.add_argument("--cpu-config", action="store_true", default=None, help="CPU-sized PPO config on both sides")
+    p.add_argument("--playground-config", dest="cpu_config", action="store_false",
+                   help="Playground's own (GPU-sized) PPO config on both sides, also on a CPU")
     p.add_argument("--no-anchor", action="store_true", help="skip the Playground/Brax side")
     p.add_argument("--impl", default="jax", help="mjxrl physics backend for our side: jax | native | auto")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override (both sides)")

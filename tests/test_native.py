@@ -234,3 +234,33 @@ def test_applied_forces_act_for_one_step_on_every_backend():
     np.testing.assert_allclose(out["native"], out["jax"], rtol=1e-4, atol=1e-7)
     with pytest.raises(ValueError, match="unknown step inputs"):
         physics.step(env.physics, data, jnp.zeros(2), qfrc=jnp.zeros(2))
+
+
+def test_warp_without_warp_lang_is_a_clear_error(monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "warp" else real(name, *a))
+    with pytest.raises(ValueError, match="pip install warp-lang"):
+        physics.resolve_impl("warp", device="cpu")
+
+
+@pytest.mark.skipif(
+    __import__("importlib.util").util.find_spec("warp") is None, reason="MJX-Warp needs warp-lang (pip install warp-lang)"
+)
+def test_warp_agrees_with_native_on_point_mass():
+    out = {}
+    for impl in ("native", "warp"):
+        env = mjxrl.make("PointMassEasy", impl=impl, **SMALL_ENV)
+        vec = wrappers.VecEnv(env, 4)
+        actions = jax.random.uniform(jax.random.key(1), (20, 4, 2), minval=-1, maxval=1)
+
+        def run(key, actions):
+            def body(s, a):
+                s = vec.step(s, a)
+                return s, s.obs["state"]
+
+            return jax.lax.scan(body, vec.reset(key), actions)[1]
+
+        out[impl] = np.asarray(jax.jit(run)(jax.random.key(0), actions))
+    np.testing.assert_allclose(out["warp"], out["native"], atol=1e-4)
