@@ -48,7 +48,7 @@ def ours_time_to_return(target: float, num_envs: int, max_steps: int, eval_every
         chunks += 1
         if chunks % eval_every:
             continue
-        row: dict[str, Any] = {}
+        row: dict[str, Any] = {"iteration": iteration}
         loops._attach_eval(setup, state, [row])  # noqa: SLF001 - the loop's own evaluation
         steps = iteration * setup.steps_per_iteration
         curve.append((time.perf_counter() - t0, steps, row["eval_return"]))

@@ -166,7 +166,16 @@ def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, itera
         state, m = _block(chunk(state))
     run_s = time.perf_counter() - t
     steps = chunks * setup.iterations_per_chunk * setup.steps_per_iteration
+    # where the time goes: the rollout alone (policy + env), the rest is the update
+    rollout = jax.jit(lambda ts: loops._rollout(setup, ts, ())[0].reward).lower(state).compile()  # noqa: SLF001
+    _block(rollout(state))
+    t = time.perf_counter()
+    _block(rollout(state))
+    rollout_s = time.perf_counter() - t
+    iteration_s = run_s / (chunks * setup.iterations_per_chunk)
     return {
+        "profile": {"iteration_s": iteration_s, "rollout_s": rollout_s, "update_s": iteration_s - rollout_s,
+                    "rollout_fraction": rollout_s / iteration_s},
         "steps_per_s": steps / run_s,
         "compile_s": compile_s,
         "time_to_first_update_s": first_update_s,
