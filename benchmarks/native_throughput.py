@@ -89,38 +89,39 @@ def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: b
     """One row at ``num_envs``: native, bare references and (optionally) MJX-JAX.
 
     The runners alternate for ``rounds`` rounds (this CPU's speed drifts by tens of
-    percent between seconds); ratios are the medians of per-round ratios.
+    percent between minutes); rates are medians, ratios the medians of per-round ratios.
     """
     threads = threads or native.default_threads()
     ours, compile_s = env_step_runner("native", num_envs, steps, threads)
     runners = {
-        "native": ours,
-        "bare": bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_NONE), persistent=False),
-        "bare_vel": bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_VEL), persistent=True),
+        "native": (ours, steps),
+        "bare": (bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_NONE), persistent=False), steps),
+        "bare_vel": (bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_VEL), persistent=True), steps),
     }
-    times: dict[str, list[float]] = {k: [] for k in runners}
-    for _ in range(rounds):
-        for k, run in runners.items():
-            times[k].append(run())
-    rate = {k: num_envs * steps / float(np.median(v)) for k, v in times.items()}
-    per_round = lambda ref: float(np.median(np.asarray(times[ref]) / np.asarray(times["native"])))  # noqa: E731
-    row: dict[str, Any] = {
-        "kind": "raw_step", "impl": "native", "num_envs": num_envs, "threads": threads, "rounds": rounds,
-        "ours_steps_per_s": rate["native"],
-        "reference_steps_per_s": rate["bare"],
-        "ratio": per_round("bare"),
-        "reference": "mujoco.batch.Batch(nthread=threads).step() loop, same model and start states",
-        "reference_vel_steps_per_s": rate["bare_vel"],
-        "ratio_vs_reference_vel": per_round("bare_vel"),
-        "reference_vel": "persistent Batch.step(stage=mjSTAGE_VEL): derived fields at the new state, as native",
-        "native_compile_s": compile_s,
-        "times_s": times,
-    }
+    jax_compile = None
     if with_jax:
         jax_run, jax_compile = env_step_runner("jax", num_envs, jax_steps, threads)
-        jax_run()
-        jax_rate = num_envs * jax_steps / min(jax_run() for _ in range(2))
-        row.update(jax_steps_per_s=jax_rate, jax_compile_s=jax_compile, ratio_vs_jax=rate["native"] / jax_rate)
+        runners["jax"] = (jax_run, jax_steps)
+    rates: dict[str, list[float]] = {k: [] for k in runners}
+    for _ in range(rounds):
+        for k, (run, n_steps) in runners.items():
+            rates[k].append(num_envs * n_steps / run())
+    median = lambda k: float(np.median(rates[k]))  # noqa: E731
+    ratio = lambda ref: float(np.median(np.asarray(rates["native"]) / np.asarray(rates[ref])))  # noqa: E731
+    row: dict[str, Any] = {
+        "kind": "raw_step", "impl": "native", "num_envs": num_envs, "threads": threads, "rounds": rounds,
+        "ours_steps_per_s": median("native"),
+        "reference_steps_per_s": median("bare"),
+        "ratio": ratio("bare"),
+        "reference": "mujoco.batch.Batch(nthread=threads).step() loop, same model and start states",
+        "reference_vel_steps_per_s": median("bare_vel"),
+        "ratio_vs_reference_vel": ratio("bare_vel"),
+        "reference_vel": "persistent Batch.step(stage=mjSTAGE_VEL): derived fields at the new state, as native",
+        "native_compile_s": compile_s,
+        "rates_per_round": rates,
+    }
+    if with_jax:
+        row.update(jax_steps_per_s=median("jax"), jax_compile_s=jax_compile, ratio_vs_jax=ratio("jax"))
     return row
 
 
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=300, help="timed steps per native/bare measurement")
     p.add_argument("--jax-steps", type=int, default=50, help="timed steps per MJX-JAX measurement")
     p.add_argument("--no-jax", action="store_true", help="skip the MJX-JAX column")
-    p.add_argument("--rounds", type=int, default=5, help="alternating timing rounds per row")
+    p.add_argument("--rounds", type=int, default=4, help="alternating timing rounds per row")
     args = p.parse_args(argv)
     base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.native_throughput"] + sys.argv[1:])}
     print(f"device: {base['device']}")

@@ -2,10 +2,11 @@
 ``jax.pure_callback``.
 
 Only :mod:`mjxrl.physics` uses this module. The physics state travels through JAX as
-:class:`NativeData`: MuJoCo's float64 ``mjSTATE_INTEGRATION`` row stored bit for bit
-as ``uint32`` pairs (JAX runs in float32, and a float32 round trip per step would
-break determinism and exact resets), plus float32 copies of the fields env code reads
-(``qpos``, ``qvel``, ``ctrl``, poses, sensors, ...). Every operation is one callback
+:class:`NativeData`: MuJoCo's float64 ``mjSTATE_INTEGRATION`` row (less the applied
+forces, which are per-step inputs) stored bit for bit as ``uint32`` pairs (JAX runs in
+float32, and a float32 round trip per step would break determinism and exact resets),
+plus float32 copies of the fields env code reads (``qpos``, ``qvel``, ``ctrl``, and the
+derived fields the env names: poses, sensors, ...). Every operation is one callback
 over the whole batch: ``vmap`` (any nesting) is ``vmap_method="broadcast_all"``, and
 the callback flattens the leading axes into the simulations of one ``Batch`` call.
 
@@ -56,7 +57,9 @@ class NativeData:
     """Physics data of the native backend (a leading batch axis once vmapped).
 
     Attributes:
-      state: the float64 integration row as ``uint32`` pairs, ``(2 * nstate,)``.
+      state: the float64 integration row without ``qfrc_applied``/``xfrc_applied``, as
+        ``uint32`` pairs, ``(2 * Simulator.nstate,)``; ``physics.mj_state`` gives the
+        full MuJoCo row.
       fields: float32 copies of the state and derived fields, by MjData name; read
         them as attributes (``data.qpos``). They are outputs: change the state with
         ``mjxrl.physics.set_state``.
