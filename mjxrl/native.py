@@ -152,9 +152,11 @@ class Simulator:
         return jnp.asarray(self.default_row.view(np.uint32))
 
     def result_shapes(self) -> tuple[jax.ShapeDtypeStruct, jax.ShapeDtypeStruct]:
+        """Per-simulation shapes of a callback's outputs: state bits, packed float32 fields."""
         return (jax.ShapeDtypeStruct((2 * self.nstate,), jnp.uint32), jax.ShapeDtypeStruct((self.packed_size,), jnp.float32))
 
     def unpack(self, state: jax.Array, packed: jax.Array) -> NativeData:
+        """Split the packed float32 output into named fields (in JAX, per simulation)."""
         fields = {f: packed[o : o + n].reshape(self.shapes[f]) for f, (o, n) in self.layout.items()}
         return NativeData(state=state, fields=fields)
 
@@ -194,6 +196,7 @@ class Simulator:
             return self._batches[key]
 
     def host_op(self, op: tuple, state: np.ndarray, wvals: tuple, pvals: tuple):
+        """The callback body: any leading batch axes of ``state`` are the simulations."""
         kind, wnames, pnames = op
         lead = state.shape[:-1]
         n = int(np.prod(lead, dtype=np.int64))
