@@ -82,6 +82,8 @@ def _where(mask: jax.Array, a, b):
     """Per-env select over pytrees with a leading batch axis."""
 
     def sel(x, y):
+        if x.shape[: mask.ndim] != mask.shape:  # not per env (MJX-Warp keeps some shared, empty leaves)
+            return x
         m = mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim))
         return jnp.where(m, x, y)
 
