@@ -30,46 +30,17 @@ import numpy as np
 from mujoco import batch as mj_batch
 
 import mjxrl
-from benchmarks.train_throughput import _block, _write, device_name, versions
+from benchmarks.train_throughput import _write, device_name, raw_step_runner, start_states, versions
 from mjxrl import native, physics
-
-
-def env_step_runner(impl: str, num_envs: int, steps: int, threads: int, seed: int = 0):
-    """A timed runner of ``jit(scan(vmap(env.step)))`` with random actions, and its compile time."""
-    env = mjxrl.make("CheetahRun", impl=impl, threads=threads)
-    keys = jax.random.split(jax.random.PRNGKey(seed), num_envs)
-    state = _block(jax.jit(jax.vmap(env.reset))(keys))
-    step = jax.vmap(env.step)
-
-    def rollout(state, key):
-        def body(carry, _):
-            s, k = carry
-            k, k_act = jax.random.split(k)
-            a = jax.random.uniform(k_act, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
-            return (step(s, a), k), None
-
-        return jax.lax.scan(body, (state, key), None, length=steps)[0]
-
-    t = time.perf_counter()
-    compiled = jax.jit(rollout).lower(state, jax.random.PRNGKey(seed + 1)).compile()
-    compile_s = time.perf_counter() - t
-    carry = [_block(compiled(state, jax.random.PRNGKey(seed + 1)))]  # warm-up
-
-    def run() -> float:
-        t = time.perf_counter()
-        carry[0] = _block(compiled(*carry[0]))
-        return time.perf_counter() - t
-
-    return run, compile_s
 
 
 def bare_batch_runner(num_envs: int, steps: int, threads: int, stage: int, persistent: bool, seed: int = 0):
     """A timed runner of a bare ``Batch.step`` loop on the same model and start states."""
     env = mjxrl.make("CheetahRun", impl="native", threads=threads)
-    start = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), num_envs)).data
+    start = start_states(env, num_envs, seed).data
     b = mj_batch.Batch(env.physics.mj_model, num_envs, env.physics.sim.threads, persistent=persistent)
     b.state[:] = physics.mj_state(env.physics, start)
-    for f in native.DEFAULT_DERIVED:  # the same outputs copied out as native
+    for f in env.physics.sim.carried:  # the same outputs copied out as native
         b.bind(f)
     ctrl = b.bind("ctrl")
     actions = np.random.default_rng(seed).uniform(-1, 1, (steps, num_envs, env.action_size))
@@ -92,7 +63,7 @@ def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: b
     percent between minutes); rates are medians, ratios the medians of per-round ratios.
     """
     threads = threads or native.default_threads()
-    ours, compile_s = env_step_runner("native", num_envs, steps, threads)
+    ours, compile_s = raw_step_runner(num_envs, steps, "native", threads)
     runners = {
         "native": (ours, steps),
         "bare": (bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_NONE), persistent=False), steps),
@@ -100,7 +71,7 @@ def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: b
     }
     jax_compile = None
     if with_jax:
-        jax_run, jax_compile = env_step_runner("jax", num_envs, jax_steps, threads)
+        jax_run, jax_compile = raw_step_runner(num_envs, jax_steps, "jax", threads)
         runners["jax"] = (jax_run, jax_steps)
     rates: dict[str, list[float]] = {k: [] for k in runners}
     for _ in range(rounds):

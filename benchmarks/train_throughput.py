@@ -116,13 +116,22 @@ def _block(tree):
     return jax.tree.map(lambda x: x.block_until_ready() if hasattr(x, "block_until_ready") else x, tree)
 
 
-def ours_raw_step_rate(num_envs: int, steps: int = 1000, seed: int = 0, impl: str = "jax") -> dict[str, float]:
-    """mjxrl CheetahRun stepped exactly like :func:`benchmarks.anchor.anchor_raw_step_rate`."""
+def start_states(env, num_envs: int, seed: int = 0):
+    """The reset states every raw-step measurement starts from (keys as the anchor's)."""
+    _, k_reset = jax.random.split(jax.random.PRNGKey(seed))
+    return _block(jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, num_envs)))
+
+
+def raw_step_runner(num_envs: int, steps: int, impl: str = "jax", threads: int = 0, seed: int = 0):
+    """A timed runner of ``jit(scan(vmap(env.step)))`` with random actions, and its compile time.
+
+    Each call of the runner continues from where the last one stopped and returns its wall time.
+    """
     import mjxrl
 
-    env = mjxrl.make("CheetahRun", impl=impl)
-    key, k_reset = jax.random.split(jax.random.PRNGKey(seed))
-    state = _block(jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, num_envs)))
+    env = mjxrl.make("CheetahRun", impl=impl, threads=threads)
+    key = jax.random.split(jax.random.PRNGKey(seed))[0]
+    state = start_states(env, num_envs, seed)
     step = jax.vmap(env.step)
 
     def rollout(state, key):
@@ -132,16 +141,25 @@ def ours_raw_step_rate(num_envs: int, steps: int = 1000, seed: int = 0, impl: st
             a = jax.random.uniform(k_act, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
             return (step(s, a), k), None
 
-        (state, key), _ = jax.lax.scan(body, (state, key), None, length=steps)
-        return state, key
+        return jax.lax.scan(body, (state, key), None, length=steps)[0]
 
     t = time.perf_counter()
     compiled = jax.jit(rollout).lower(state, key).compile()
     compile_s = time.perf_counter() - t
-    state, key = _block(compiled(state, key))
-    t = time.perf_counter()
-    _block(compiled(state, key))
-    run_s = time.perf_counter() - t
+    carry = [_block(compiled(state, key))]  # warm-up
+
+    def run() -> float:
+        t = time.perf_counter()
+        carry[0] = _block(compiled(*carry[0]))
+        return time.perf_counter() - t
+
+    return run, compile_s
+
+
+def ours_raw_step_rate(num_envs: int, steps: int = 1000, seed: int = 0, impl: str = "jax") -> dict[str, float]:
+    """mjxrl CheetahRun stepped exactly like :func:`benchmarks.anchor.anchor_raw_step_rate`."""
+    run, compile_s = raw_step_runner(num_envs, steps, impl, seed=seed)
+    run_s = run()
     return {"steps_per_s": num_envs * steps / run_s, "compile_s": compile_s, "run_s": run_s}
 
 
