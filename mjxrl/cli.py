@@ -1,4 +1,4 @@
-"""The ``mjxrl`` command line: ``train``, ``eval``, ``list``."""
+"""The ``mjxrl`` command line: ``train``, ``eval``, ``list``, ``demos collect``."""
 
 from __future__ import annotations
 
@@ -97,6 +97,40 @@ def _cmd_eval(args) -> int:
     return 0
 
 
+def _demos_parser(sub) -> None:
+    p = sub.add_parser("demos", help="demonstration datasets", description="Collect scripted-expert demonstrations.")
+    dsub = p.add_subparsers(dest="demos_command", required=True)
+    c = dsub.add_parser(
+        "collect",
+        help="run the scripted expert and save its successful episodes",
+        description="Run ENV_ID's scripted expert vectorised until --episodes successful episodes are kept; "
+        "each stores its start state, observations, actions, rewards and success.",
+    )
+    c.add_argument("env_id", help="env with a scripted expert (FetchReach, FetchPush, FetchPickAndPlace, FetchSlide)")
+    c.add_argument("--episodes", type=int, default=1000, help="episodes to keep")
+    c.add_argument("--filter-trivial", action="store_true", help="drop episodes whose goal starts near the achieved goal (paper's filter)")
+    c.add_argument("--out", default=None, help="output .npz (default: demos/ENV_ID.npz)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--batch", type=int, default=1000, help="episodes run in parallel per round")
+    c.add_argument("--impl", default="auto", choices=("auto", "jax", "native", "warp"), help="physics backend")
+    c.add_argument("--threads", type=int, default=0, help="native physics threads (0: every available core)")
+
+
+def _cmd_demos(args) -> int:
+    import mjxrl
+    from mjxrl import demos
+
+    env = mjxrl.make(args.env_id, impl=args.impl, threads=args.threads)
+    out = pathlib.Path(args.out or f"demos/{args.env_id}.npz")
+    t = time.perf_counter()
+    print(f"collecting {args.episodes:,} {args.env_id} demos (filter trivial: {args.filter_trivial}, impl {env.physics.impl})")
+    data, counts = demos.collect(env, args.env_id, args.episodes, filter_trivial=args.filter_trivial, seed=args.seed, batch=args.batch)
+    demos.save(data, out)
+    print(f"kept {counts['kept']:,}/{counts['total']:,} episodes (expert success {counts['success_rate']:.3f}, "
+          f"trivial dropped {counts['trivial']:,}) in {time.perf_counter() - t:.0f} s -> {out}")
+    return 0
+
+
 def _cmd_list(args) -> int:
     import mjxrl
 
@@ -116,10 +150,11 @@ def main(argv: list[str] | None = None) -> int:
     pe.add_argument("--episodes", type=int, default=16, help="episodes (parallel envs) per seed")
     pe.add_argument("--seed", type=int, default=0, help="evaluation seed")
     sub.add_parser("list", help="list registered envs", description="List the registered envs and their defaults.")
+    _demos_parser(sub)
     args = parser.parse_args(argv)
     try:
-        return {"train": _cmd_train, "eval": _cmd_eval, "list": _cmd_list}[args.command](args)
-    except ValueError as exc:
+        return {"train": _cmd_train, "eval": _cmd_eval, "list": _cmd_list, "demos": _cmd_demos}[args.command](args)
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"mjxrl: error: {exc}", file=sys.stderr)
         return 2
 

@@ -74,6 +74,17 @@ class EnvState:
         return self.terminated | self.truncated
 
 
+@struct.dataclass
+class EpisodeStart:
+    """A recorded episode start of a goal task: reset to it with the env's
+    ``reset_to(start, key)`` to replay an episode (exact on every backend: the reset
+    path is a function of these float32 values)."""
+
+    qpos: jax.Array
+    qvel: jax.Array
+    goal: jax.Array
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     """Fields every env shares; env modules subclass with their own."""

@@ -209,7 +209,7 @@ class Simulator:
             full[:, a:z] = 0.0  # applied forces: zero unless this call's inputs set them
             full[:, z:] = rows[:, a:]
             for name, value in zip(wnames, wvals):
-                b.bind(name)[:] = np.asarray(value, np.float64).reshape((n,) + self.shapes[name])
+                _write_changed(b.bind(name), np.asarray(value).reshape((n,) + self.shapes[name]))
             self._write_params(b, pnames, pvals, n)
             b.warning[:] = 0  # counters persist per simulation; a row is loaded fresh each call
             if kind == "step":
@@ -236,6 +236,14 @@ class Simulator:
             setconst |= name.startswith("opt.") or name in mujoco.MjModel._setconst_inputs
         if setconst:
             b.set_const()
+
+
+def _write_changed(target: np.ndarray, value: np.ndarray) -> None:
+    """Write the float32 ``value`` into the float64 state ``target`` where it differs
+    from the float32 mirror of ``target``: writing back a field with a few elements
+    changed (e.g. pinned joints) keeps the other elements' float64 bits."""
+    changed = target.astype(np.float32) != value
+    target[changed] = value[changed]
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))

@@ -165,10 +165,17 @@ def _mjx_inputs(data, fields: Mapping[str, jax.Array]):
     return data.replace(**{k: jnp.asarray(v, getattr(data, k).dtype) for k, v in fields.items()})
 
 
-def reset_data(phys: Physics, qpos: jax.Array, qvel: jax.Array | None = None, params: Params = None):
-    """Fresh data (MuJoCo's defaults) at (qpos, qvel) with every derived field computed."""
+def reset_data(phys: Physics, qpos: jax.Array, qvel: jax.Array | None = None, params: Params = None, **state: jax.Array):
+    """Fresh data (MuJoCo's defaults) at (qpos, qvel) with every derived field computed.
+
+    ``state`` sets other state fields of the fresh data (``time``, ``act``, ``mocap_pos``, ...).
+    """
     qvel = jnp.zeros(phys.mj_model.nv) if qvel is None else qvel
     fields = {"qpos": jnp.asarray(qpos, jnp.float32), "qvel": jnp.asarray(qvel, jnp.float32)}
+    fields.update({k: jnp.asarray(v, jnp.float32) for k, v in state.items()})
+    unknown = [k for k in fields if k not in native.STATE_FIELDS]
+    if unknown:
+        raise ValueError(f"cannot set {unknown}; settable state fields: {', '.join(native.STATE_FIELDS)}")
     if phys.impl == "native":
         return phys.sim.run("forward", phys.sim.default_state(), fields, params or {})
     m = _model(phys, params)

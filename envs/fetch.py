@@ -1,0 +1,392 @@
+"""Fetch arm tasks: ``FetchReach``, ``FetchPush``, ``FetchPickAndPlace``, ``FetchSlide``.
+
+Task semantics follow gymnasium-robotics' Fetch v4 (``fetch_env.py`` and the task
+modules of gymnasium-robotics 1.4.2, read for every constant); the model is that
+package's Fetch MJCF, loaded at run time from the installed package and edited with
+``mujoco.MjSpec`` so that MJX-JAX can run it cheaply.
+
+Spec (v4; r = range, h = height):
+
+================  =======  =======  ============  ========
+constant          Reach    Push     PickAndPlace  Slide
+================  =======  =======  ============  ========
+model file        reach    push     pick_and_place slide
+base slides x,y   .4049,.48 .405,.48 .405,.48     .05,.48
+has_object        no       yes      yes           yes
+block_gripper     yes      yes      no            yes
+gripper_extra_h   0.2      0.0      0.2           -0.02
+target_in_the_air yes      no       yes           no
+target_offset     0        0        0             (0.4,0,0)
+obj_range         0.15     0.15     0.15          0.1
+target_range      0.15     0.15     0.15          0.3
+distance thresh.  0.05     0.05     0.05          0.05
+================  =======  =======  ============  ========
+
+Common: 20 substeps of 0.002 s (control dt 0.04 s); 50-step episodes, truncated only.
+Action ``a`` in [-1, 1]^4. Each step: the gripper actuators (PickAndPlace only) get
+``ctrl = finger qpos + a[3]`` (position actuators are relative); the mocap is reset to
+the gripper link's pose and moved by ``0.05 a[:3]`` with the quaternion increment
+``[1, 0, 1, 0]`` added (MuJoCo normalises it); 20 physics steps; with a blocked gripper
+the finger joints are then set to 0 and the state is forwarded. Observation (``observation``,
+10-d Reach, 25-d otherwise): grip site position, [object position, object - grip,]
+finger qpos (r, l), [object Euler xyz (``rotations.mat2euler``), object linear velocity
+relative to the grip's, object angular velocity,] grip linear velocity, finger qvel;
+every velocity multiplied by dt = 0.04. ``achieved_goal``: grip site (Reach) or object
+site. Goals: ``initial_gripper_xpos + U(-target_range, target_range)^3``; object tasks
+add ``target_offset``, put z at the settled object height, and (PickAndPlace) lift it by
+``U(0, 0.45)`` half the time. Object xy: ``initial_gripper_xy + U(-obj_range, obj_range)^2``
+resampled while within 0.1 m of the gripper. Reward sparse ``-(d > 0.05)`` or dense
+``-d``; ``success`` metric ``d < 0.05``. The start state is the reference's: the
+initial joint values, the weld reset, the gripper moved to its start by 10 control
+steps of mocap motion, computed once on the host with MuJoCo.
+
+Deviations from the reference model (all for MJX; the same model on every backend):
+  * Fixed base: the three base slide joints (damping 1e11) are removed and the base
+    body placed where the slides held it. Observations do not include them.
+  * Collisions: only the two finger boxes, the object, the table and the floor collide;
+    the arm, head and torso meshes are visual only (163 candidate pairs, 576 contacts in
+    the full scene; 8 pairs here). The reference arm never touches the table in these
+    tasks' workspace, so this changes no contact the tasks rely on.
+  * Margins are 0 on every geom (the reference uses 0.001 on the robot; MJX-JAX rejects
+    mesh margins, and contacts then start 1 mm later).
+  * Slide's puck (a cylinder, which MJX-JAX cannot collide with a box) is a convex
+    24-sided prism mesh of the same radius (0.025), half-height (0.02), mass (2) and
+    friction (0.1, 0.005, 0.0001).
+  * Solver: Newton with ``solver_iterations``/``ls_iterations`` (defaults below, chosen by
+    ``benchmarks/fetch_solver.py`` and the stability test; the reference runs 100/50).
+  * PickAndPlace (gripper not blocked): the reference reads poses and velocities after
+    ``mj_step``, i.e. one 2 ms substep before the new state; here they describe the new
+    state on every task (as after the forward pass of the blocked-gripper tasks).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+
+from mjxrl import core, physics
+
+N_SUBSTEPS = 20
+MAX_POS_DELTA = 0.05
+ROT_INCREMENT = (1.0, 0.0, 1.0, 0.0)
+OBJECT_MIN_DIST = 0.1  # object start resampled while closer than this to the gripper (xy)
+PUCK_SIDES = 24
+_EPS4 = float(np.finfo(np.float64).eps * 4.0)
+# derived fields the env reads (native backend copies just these)
+FIELDS = ("xpos", "xquat", "site_xpos", "site_xmat", "cvel", "subtree_com")
+
+
+@dataclasses.dataclass(frozen=True)
+class FetchTaskSpec:
+    """The constants of one Fetch v4 task (see the module docstring's table)."""
+
+    xml: str
+    base_slides: tuple[float, float, float]
+    object_qpos: tuple[float, ...] | None
+    block_gripper: bool
+    gripper_extra_height: float
+    target_in_the_air: bool
+    target_offset: tuple[float, float, float]
+    obj_range: float
+    target_range: float
+    distance_threshold: float = 0.05
+
+    @property
+    def has_object(self) -> bool:
+        return self.object_qpos is not None
+
+
+TASKS = {
+    "FetchReach": FetchTaskSpec("reach.xml", (0.4049, 0.48, 0.0), None, True, 0.2, True, (0.0, 0.0, 0.0), 0.15, 0.15),
+    "FetchPush": FetchTaskSpec(
+        "push.xml", (0.405, 0.48, 0.0), (1.25, 0.53, 0.4, 1.0, 0.0, 0.0, 0.0), True, 0.0, False, (0.0, 0.0, 0.0), 0.15, 0.15
+    ),
+    "FetchPickAndPlace": FetchTaskSpec(
+        "pick_and_place.xml", (0.405, 0.48, 0.0), (1.25, 0.53, 0.4, 1.0, 0.0, 0.0, 0.0), False, 0.2, True, (0.0, 0.0, 0.0),
+        0.15, 0.15,
+    ),
+    "FetchSlide": FetchTaskSpec(
+        "slide.xml", (0.05, 0.48, 0.0), (1.7, 1.1, 0.41, 1.0, 0.0, 0.0, 0.0), True, -0.02, False, (0.4, 0.0, 0.0), 0.1, 0.3
+    ),
+}
+REWARD_TYPES = ("sparse", "dense")
+
+
+@dataclasses.dataclass(frozen=True)
+class FetchConfig(core.EnvConfig):
+    """Fetch settings (task constants are fixed by the task id)."""
+
+    episode_length: int = 50
+    reward_type: str = "sparse"
+    solver_iterations: int = 10
+    ls_iterations: int = 10
+
+    def validate(self) -> None:
+        super().validate()
+        if self.reward_type not in REWARD_TYPES:
+            raise ValueError(f"unknown reward_type {self.reward_type!r}; valid: {', '.join(REWARD_TYPES)}")
+        if self.solver_iterations < 1 or self.ls_iterations < 1:
+            raise ValueError("solver_iterations and ls_iterations must be >= 1")
+
+
+@struct.dataclass
+class FetchTask:
+    """Per-episode task fields: the goal, and the start the episode was reset to."""
+
+    goal: jax.Array  # (3,)
+    start: core.EpisodeStart
+
+
+def assets_dir() -> pathlib.Path:
+    """Folder of the Fetch MJCF files in the installed gymnasium-robotics."""
+    spec = importlib.util.find_spec("gymnasium_robotics")
+    if spec is None or not spec.submodule_search_locations:
+        raise ImportError("gymnasium-robotics is not installed; `pip install gymnasium-robotics` (a core dependency of mjxrl)")
+    return pathlib.Path(list(spec.submodule_search_locations)[0]) / "envs" / "assets" / "fetch"
+
+
+def _prism_vertices(radius: float, half_height: float, sides: int) -> np.ndarray:
+    angles = 2 * np.pi * np.arange(sides) / sides
+    ring = np.stack([radius * np.cos(angles), radius * np.sin(angles)], axis=1)
+    top = np.concatenate([ring, np.full((sides, 1), half_height)], axis=1)
+    return np.concatenate([top, top * np.array([1.0, 1.0, -1.0])]).ravel()
+
+
+def build_spec(task: FetchTaskSpec, config: FetchConfig) -> mujoco.MjSpec:
+    """The reference MJCF edited for MJX (module docstring: deviations)."""
+    spec = mujoco.MjSpec.from_file(str(assets_dir() / task.xml))
+    base = spec.body("robot0:base_link")
+    base.pos = np.asarray(base.pos) + np.asarray(task.base_slides)
+    for i in range(3):
+        spec.delete(spec.joint(f"robot0:slide{i}"))
+    colliding = {"robot0:r_gripper_finger_link", "robot0:l_gripper_finger_link", "object0", "table0", "floor0"}
+    for geom in spec.geoms:
+        if geom.type == mujoco.mjtGeom.mjGEOM_MESH or geom.name not in colliding:
+            geom.contype = geom.conaffinity = 0
+        if geom.type == mujoco.mjtGeom.mjGEOM_MESH:
+            geom.margin = 0.0
+    for geom in spec.geoms:  # the table of push/pick_and_place has no name
+        if geom.parent.name == "table0":
+            geom.contype = geom.conaffinity = 1
+    if task.xml == "slide.xml":
+        puck = spec.geom("object0")
+        radius, half_height = float(puck.size[0]), float(puck.size[1])
+        spec.add_mesh(name="puck", uservert=_prism_vertices(radius, half_height, PUCK_SIDES))
+        puck.type = mujoco.mjtGeom.mjGEOM_MESH
+        puck.meshname = "puck"
+    spec.option.iterations = config.solver_iterations
+    spec.option.ls_iterations = config.ls_iterations
+    return spec
+
+
+def _settle(mj_model: mujoco.MjModel, task: FetchTaskSpec) -> dict[str, np.ndarray]:
+    """The reference's ``_env_setup`` on the host: initial joints, weld reset, gripper
+    moved to its start; returns the start state and the goal-sampling anchors."""
+    data = mujoco.MjData(mj_model)
+    if task.has_object:
+        adr = mj_model.jnt_qposadr[mj_model.joint("object0:joint").id]
+        data.qpos[adr : adr + 7] = task.object_qpos
+    for i in range(mj_model.neq):  # reset_mocap_welds
+        if mj_model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
+            mj_model.eq_data[i, :7] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    mujoco.mj_forward(mj_model, data)
+    grip = data.site("robot0:grip").xpos
+    data.mocap_pos[0] = np.array([-0.498, 0.005, -0.431 + task.gripper_extra_height]) + grip
+    data.mocap_quat[0] = ROT_INCREMENT
+    for _ in range(10):
+        mujoco.mj_step(mj_model, data, nstep=N_SUBSTEPS)
+    return {
+        "time": np.array(data.time),
+        "qpos": data.qpos.copy(),
+        "qvel": data.qvel.copy(),
+        "gripper_xpos": data.site("robot0:grip").xpos.copy(),
+        "height_offset": np.array(data.site("object0").xpos[2] if task.has_object else 0.0),
+    }
+
+
+def mat2euler(mat: jax.Array) -> jax.Array:
+    """Relative xyz Euler angles of a rotation matrix (gymnasium-robotics' convention)."""
+    cy = jnp.sqrt(mat[2, 2] ** 2 + mat[1, 2] ** 2)
+    ok = cy > _EPS4
+    z = jnp.where(ok, -jnp.arctan2(mat[0, 1], mat[0, 0]), -jnp.arctan2(-mat[1, 0], mat[1, 1]))
+    y = -jnp.arctan2(-mat[0, 2], cy)
+    x = jnp.where(ok, -jnp.arctan2(mat[1, 2], mat[2, 2]), 0.0)
+    return jnp.stack([x, y, z])
+
+
+class FetchEnv(core.Env):
+    """One Fetch v4 task on MJX or native MuJoCo (module docstring)."""
+
+    def __init__(self, env_id: str, config: FetchConfig):
+        self.env_id = env_id
+        self.task = TASKS[env_id]
+        self.config = config
+        mj_model = build_spec(self.task, config).compile()
+        start = _settle(mj_model, self.task)
+        self.physics = physics.load(mj_model, n_substeps=N_SUBSTEPS, impl=config.impl, threads=config.threads, fields=FIELDS)
+        m = mj_model
+        self._grip_site = m.site("robot0:grip").id
+        self._gripper_body = m.body("robot0:gripper_link").id
+        self._grip_root = int(m.body_rootid[m.site_bodyid[self._grip_site]])
+        self._fingers_qpos = np.array([m.jnt_qposadr[m.joint(f"robot0:{s}_gripper_finger_joint").id] for s in "rl"])
+        self._fingers_dof = np.array([m.jnt_dofadr[m.joint(f"robot0:{s}_gripper_finger_joint").id] for s in "rl"])
+        # position actuators (PickAndPlace): ctrl = qpos of the actuated joint + a[3]
+        self._act_qpos = np.array([m.jnt_qposadr[m.actuator_trnid[i, 0]] for i in range(m.nu)], dtype=np.int32)
+        if self.task.has_object:
+            self._obj_site = m.site("object0").id
+            self._obj_root = int(m.body_rootid[m.site_bodyid[self._obj_site]])
+            self._obj_qpos = int(m.jnt_qposadr[m.joint("object0:joint").id])
+        self.initial_time = jnp.asarray(start["time"], jnp.float32)
+        self.initial_qpos = jnp.asarray(start["qpos"], jnp.float32)
+        self.initial_qvel = jnp.asarray(start["qvel"], jnp.float32)
+        self.initial_gripper_xpos = jnp.asarray(start["gripper_xpos"], jnp.float32)
+        self.height_offset = jnp.asarray(start["height_offset"], jnp.float32)
+
+    @property
+    def action_size(self) -> int:
+        return 4
+
+    @property
+    def dt(self) -> float:
+        return self.physics.control_dt
+
+    # -- observation ----------------------------------------------------------------
+
+    def _site_velocity(self, data, site: int, root: int) -> tuple[jax.Array, jax.Array]:
+        """World linear and angular velocity of a site (``mj_objectVelocity``)."""
+        body = int(self.physics.mj_model.site_bodyid[site])
+        ang, lin = data.cvel[body, :3], data.cvel[body, 3:]
+        return lin + jnp.cross(ang, data.site_xpos[site] - data.subtree_com[root]), ang
+
+    def achieved_goal(self, data) -> jax.Array:
+        """The grip site (Reach) or the object site."""
+        return data.site_xpos[self._obj_site if self.task.has_object else self._grip_site]
+
+    def _observation(self, data) -> jax.Array:
+        dt = self.dt
+        grip = data.site_xpos[self._grip_site]
+        grip_velp = self._site_velocity(data, self._grip_site, self._grip_root)[0] * dt
+        fingers = data.qpos[self._fingers_qpos]
+        finger_vel = data.qvel[self._fingers_dof] * dt
+        if not self.task.has_object:
+            return jnp.concatenate([grip, fingers, grip_velp, finger_vel])
+        obj = data.site_xpos[self._obj_site]
+        rot = mat2euler(data.site_xmat[self._obj_site].reshape(3, 3))
+        velp, velr = self._site_velocity(data, self._obj_site, self._obj_root)
+        return jnp.concatenate([grip, obj, obj - grip, fingers, rot, velp * dt - grip_velp, velr * dt, grip_velp, finger_vel])
+
+    def _obs(self, data, goal: jax.Array) -> core.Obs:
+        observation = self._observation(data)
+        return {
+            "state": jnp.concatenate([observation, goal]),  # what a goal-conditioned policy sees
+            "observation": observation,
+            "achieved_goal": self.achieved_goal(data),
+            "desired_goal": goal,
+        }
+
+    def distance(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
+        """Euclidean goal distance."""
+        return jnp.linalg.norm(achieved - goal, axis=-1)
+
+    def compute_reward(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
+        """Sparse ``-(d > threshold)`` or dense ``-d``, as the reference's ``compute_reward``."""
+        d = self.distance(achieved, goal)
+        if self.config.reward_type == "sparse":
+            return -(d > self.task.distance_threshold).astype(jnp.float32)
+        return -d
+
+    def is_success(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
+        """``d < threshold`` as float32."""
+        return (self.distance(achieved, goal) < self.task.distance_threshold).astype(jnp.float32)
+
+    # -- reset ----------------------------------------------------------------------
+
+    def _sample_object_xy(self, key: jax.Array) -> jax.Array:
+        anchor = self.initial_gripper_xpos[:2]
+        r = self.task.obj_range
+
+        def far_enough(carry):
+            return jnp.linalg.norm(carry[1] - anchor) >= OBJECT_MIN_DIST
+
+        def draw(carry):
+            k, _ = carry
+            k, sub = jax.random.split(k)
+            return k, anchor + jax.random.uniform(sub, (2,), minval=-r, maxval=r)
+
+        return jax.lax.while_loop(lambda c: ~far_enough(c), draw, (key, anchor))[1]
+
+    def _sample_goal(self, key: jax.Array) -> jax.Array:
+        k_xyz, k_air, k_h = jax.random.split(key, 3)
+        r = self.task.target_range
+        goal = self.initial_gripper_xpos + jax.random.uniform(k_xyz, (3,), minval=-r, maxval=r)
+        if not self.task.has_object:
+            return goal
+        goal = (goal + jnp.asarray(self.task.target_offset)).at[2].set(self.height_offset)
+        if self.task.target_in_the_air:
+            lift = jnp.where(jax.random.uniform(k_air) < 0.5, jax.random.uniform(k_h, minval=0.0, maxval=0.45), 0.0)
+            goal = goal.at[2].add(lift)
+        return goal
+
+    def sample_start(self, key: jax.Array) -> core.EpisodeStart:
+        """A fresh episode start: object placement and goal, as the reference's reset."""
+        k_obj, k_goal = jax.random.split(key)
+        qpos = self.initial_qpos
+        if self.task.has_object:
+            qpos = qpos.at[self._obj_qpos : self._obj_qpos + 2].set(self._sample_object_xy(k_obj))
+        return core.EpisodeStart(qpos=qpos, qvel=self.initial_qvel, goal=self._sample_goal(k_goal))
+
+    def reset_to(self, start: core.EpisodeStart, key: jax.Array) -> core.EnvState:
+        """Begin an episode at a recorded start (exact on every backend)."""
+        data = physics.reset_data(self.physics, start.qpos, start.qvel, time=self.initial_time)
+        return core.EnvState(
+            data=data,
+            obs=self._obs(data, start.goal),
+            reward=jnp.zeros(()),
+            terminated=jnp.zeros((), bool),
+            truncated=jnp.zeros((), bool),
+            t=jnp.zeros((), jnp.int32),
+            key=key,
+            task=FetchTask(goal=start.goal, start=start),
+            metrics={"success": self.is_success(self.achieved_goal(data), start.goal)},
+        )
+
+    def _reset(self, key: jax.Array) -> core.EnvState:
+        key, sub = jax.random.split(key)
+        return self.reset_to(self.sample_start(sub), key)
+
+    # -- step -----------------------------------------------------------------------
+
+    def _step(self, state: core.EnvState, action: jax.Array) -> core.EnvState:
+        data = state.data
+        ctrl = data.qpos[self._act_qpos] + action[3] if self.physics.mj_model.nu else jnp.zeros(0)
+        mocap_pos = (data.xpos[self._gripper_body] + MAX_POS_DELTA * action[:3])[None]
+        mocap_quat = (data.xquat[self._gripper_body] + jnp.asarray(ROT_INCREMENT))[None]
+        data = physics.step(self.physics, data, ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat)
+        if self.task.block_gripper:
+            data = physics.set_state(self.physics, data, qpos=data.qpos.at[self._fingers_qpos].set(0.0))
+        goal = state.task.goal
+        achieved = self.achieved_goal(data)
+        return state.replace(
+            data=data,
+            obs=self._obs(data, goal),
+            reward=self.compute_reward(achieved, goal),
+            metrics={"success": self.is_success(achieved, goal)},
+        )
+
+
+def _factory(env_id: str):
+    def make(config: FetchConfig) -> FetchEnv:
+        return FetchEnv(env_id, config)
+
+    return make
+
+
+for _env_id in TASKS:
+    core.register(_env_id, _factory(_env_id), FetchConfig)
