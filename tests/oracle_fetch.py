@@ -1,0 +1,162 @@
+"""Reference oracle for the Fetch parity test (``tests/test_fetch_oracle.py``).
+
+Runs gymnasium-robotics' Fetch v4 envs (the reference implementation) in a separate
+Python that has ``mujoco`` and ``gymnasium-robotics`` but not mjxrl or JAX, so the
+reference keeps its own MuJoCo version. Standalone: imports only numpy, gymnasium,
+gymnasium_robotics and mujoco.
+
+Protocol (stdin/stdout, binary): every message, both ways, is an 8-byte little-endian
+length followed by that many bytes of an ``.npz`` archive (``np.savez``; strings are
+0-d unicode arrays, nothing is pickled). Requests carry ``cmd``:
+
+* ``reset``: ``env_id`` (e.g. ``FetchPush-v4``), ``num_envs`` K, ``seed`` base. Makes
+  K envs (kept for later ``step``s; replaces the previous set) and resets env i with
+  seed ``base + i``. Reply, stacked over envs: ``qpos`` (K, nq), ``qvel`` (K, nv)
+  (``data.qpos``/``data.qvel``, the reference's full state, base slides included),
+  ``goal``, ``initial_gripper_xpos``, ``height_offset`` (0 without an object),
+  ``observation``, ``achieved_goal``, ``desired_goal``, ``time``; and the model's
+  ``joint_names``, ``jnt_qposadr``, ``jnt_dofadr``.
+* ``step``: ``action`` (K, 4). Steps every env once (the unwrapped env: no time limit,
+  so any number of steps works). Reply: ``observation``, ``achieved_goal``,
+  ``desired_goal``, ``reward``, ``is_success`` (float), ``qpos``, ``qvel``.
+* ``replay``: ``actions`` (K, T, 4). T steps of ``step`` in one round trip; reply as
+  ``step`` with a time axis after the env axis (K, T, ...).
+* ``close``: reply ``ok`` and exit. End of input also exits.
+
+Errors are replied as ``{"error": message}`` and the loop continues.
+
+Usage: ``python tests/oracle_fetch.py`` (then speak the protocol), or
+``python tests/oracle_fetch.py --selftest`` to check the installation.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import struct
+import sys
+import traceback
+
+# The protocol owns the original stdout; anything else printed (gymnasium-robotics'
+# import banner, MuJoCo warnings from C) goes to stderr.
+_PROTO_OUT = os.fdopen(os.dup(1), "wb", buffering=0)
+os.dup2(2, 1)
+sys.stdout = sys.stderr
+
+import numpy as np  # noqa: E402
+
+
+def read_message(stream) -> dict | None:
+    header = stream.read(8)
+    if len(header) < 8:
+        return None
+    (n,) = struct.unpack("<Q", header)
+    payload = stream.read(n)
+    with np.load(io.BytesIO(payload), allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def write_message(stream, arrays: dict) -> None:
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+    data = buf.getvalue()
+    stream.write(struct.pack("<Q", len(data)) + data)
+    stream.flush()
+
+
+class Oracle:
+    def __init__(self):
+        import gymnasium as gym
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+        self._gym = gym
+        self.envs: list = []
+
+    def reset(self, env_id: str, num_envs: int, seed: int) -> dict:
+        for e in self.envs:
+            e.close()
+        self.envs = [self._gym.make(env_id).unwrapped for _ in range(num_envs)]
+        out: dict[str, list] = {k: [] for k in (
+            "qpos", "qvel", "goal", "initial_gripper_xpos", "height_offset", "time",
+            "observation", "achieved_goal", "desired_goal")}
+        for i, env in enumerate(self.envs):
+            obs, _ = env.reset(seed=seed + i)
+            out["qpos"].append(env.data.qpos.copy())
+            out["qvel"].append(env.data.qvel.copy())
+            out["goal"].append(np.asarray(env.goal, np.float64).copy())
+            out["initial_gripper_xpos"].append(np.asarray(env.initial_gripper_xpos, np.float64).copy())
+            out["height_offset"].append(float(getattr(env, "height_offset", 0.0)) if env.has_object else 0.0)
+            out["time"].append(float(env.data.time))
+            for k in ("observation", "achieved_goal", "desired_goal"):
+                out[k].append(obs[k])
+        reply = {k: np.stack([np.asarray(v) for v in vals]) for k, vals in out.items()}
+        m = self.envs[0].model
+        reply["joint_names"] = np.array([m.joint(j).name for j in range(m.njnt)])
+        reply["jnt_qposadr"] = np.asarray(m.jnt_qposadr)
+        reply["jnt_dofadr"] = np.asarray(m.jnt_dofadr)
+        return reply
+
+    def step(self, action: np.ndarray) -> dict:
+        action = np.asarray(action, np.float64)
+        if action.shape != (len(self.envs), 4):
+            raise ValueError(f"action shape {action.shape}, expected ({len(self.envs)}, 4)")
+        out: dict[str, list] = {k: [] for k in (
+            "observation", "achieved_goal", "desired_goal", "reward", "is_success", "qpos", "qvel")}
+        for env, a in zip(self.envs, action):
+            obs, reward, _, _, info = env.step(a)
+            for k in ("observation", "achieved_goal", "desired_goal"):
+                out[k].append(obs[k])
+            out["reward"].append(float(reward))
+            out["is_success"].append(float(info["is_success"]))
+            out["qpos"].append(env.data.qpos.copy())
+            out["qvel"].append(env.data.qvel.copy())
+        return {k: np.stack([np.asarray(v) for v in vals]) for k, vals in out.items()}
+
+    def replay(self, actions: np.ndarray) -> dict:
+        steps = [self.step(actions[:, t]) for t in range(actions.shape[1])]
+        return {k: np.stack([s[k] for s in steps], axis=1) for k in steps[0]}
+
+
+def serve(inp, out) -> None:
+    oracle = Oracle()
+    while True:
+        msg = read_message(inp)
+        if msg is None:
+            return
+        try:
+            cmd = str(msg["cmd"])
+            if cmd == "reset":
+                reply = oracle.reset(str(msg["env_id"]), int(msg["num_envs"]), int(msg["seed"]))
+            elif cmd == "step":
+                reply = oracle.step(msg["action"])
+            elif cmd == "replay":
+                reply = oracle.replay(msg["actions"])
+            elif cmd == "close":
+                write_message(out, {"ok": np.array(True)})
+                return
+            else:
+                raise ValueError(f"unknown cmd {cmd!r}")
+        except Exception:  # report and keep serving
+            reply = {"error": np.array(traceback.format_exc())}
+        write_message(out, reply)
+
+
+def selftest() -> None:
+    import mujoco
+    import gymnasium_robotics
+
+    oracle = Oracle()
+    r = oracle.reset("FetchPush-v4", 2, 0)
+    s = oracle.step(np.zeros((2, 4)))
+    print(f"mujoco {mujoco.__version__}, gymnasium-robotics {gymnasium_robotics.__version__}: "
+          f"qpos {r['qpos'].shape}, observation {s['observation'].shape}", file=sys.stderr)
+    write_message(_PROTO_OUT, {"mujoco": np.array(mujoco.__version__),
+                               "gymnasium_robotics": np.array(gymnasium_robotics.__version__)})
+
+
+if __name__ == "__main__":
+    if "--selftest" in sys.argv[1:]:
+        selftest()
+    else:
+        serve(sys.stdin.buffer, _PROTO_OUT)
