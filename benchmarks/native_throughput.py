@@ -1,6 +1,6 @@
 """Raw env-step rate of the native backend against bare ``mujoco.batch.Batch`` and MJX-JAX.
 
-All three sides step DM Control's cheetah with our CheetahRun model (solver 4/8) on
+All three sides step the same model (default: DM Control's cheetah, our CheetahRun, solver 4/8; `--env-ids` for others) on
 the same CPU, in one process, from the same reset states, with random actions:
 
 * ``native``: mjxrl's ``CheetahRun`` on ``impl="native"``, ``jit(scan(vmap(env.step)))``
@@ -15,6 +15,8 @@ Usage::
 
     python -m benchmarks.native_throughput --out benchmarks/results/cpu_native_throughput.json
     python -m benchmarks.native_throughput --envs 256,1024,4096 --threads 16 --out gpu_host.json
+    python -m benchmarks.native_throughput --env-ids FetchReach,FetchPush,FetchPickAndPlace,FetchSlide --no-jax \
+        --envs 256,1024 --steps 20 --out benchmarks/results/cpu_fetch_native_throughput.json
 """
 
 from __future__ import annotations
@@ -34,9 +36,10 @@ from benchmarks.train_throughput import _write, device_name, raw_step_runner, st
 from mjxrl import native, physics
 
 
-def bare_batch_runner(num_envs: int, steps: int, threads: int, stage: int, persistent: bool, seed: int = 0):
-    """A timed runner of a bare ``Batch.step`` loop on the same model and start states."""
-    env = mjxrl.make("CheetahRun", impl="native", threads=threads)
+def bare_batch_runner(num_envs: int, steps: int, threads: int, stage: int, persistent: bool, seed: int = 0, env_id: str = "CheetahRun"):
+    """A timed runner of a bare ``Batch.step`` loop on the same model and start states
+    (``n_substeps`` physics steps per control step, controls written when the model has any)."""
+    env = mjxrl.make(env_id, impl="native", threads=threads)
     start = start_states(env, num_envs, seed).data
     b = mj_batch.Batch(env.physics.mj_model, num_envs, env.physics.sim.threads, persistent=persistent)
     b.state[:] = physics.mj_state(env.physics, start)
@@ -45,33 +48,38 @@ def bare_batch_runner(num_envs: int, steps: int, threads: int, stage: int, persi
     ctrl = b.bind("ctrl")
     actions = np.random.default_rng(seed).uniform(-1, 1, (steps, num_envs, env.action_size))
 
+    nstep = env.physics.n_substeps
+    has_ctrl = env.physics.mj_model.nu > 0
+    actions = actions[..., : env.physics.mj_model.nu]
+
     def run() -> float:
         t = time.perf_counter()
         for a in actions:
-            ctrl[:] = a
-            b.step(stage=stage)
+            if has_ctrl:
+                ctrl[:] = a
+            b.step(nstep=nstep, stage=stage)
         return time.perf_counter() - t
 
     run()  # warm-up: thread pool, caches
     return run
 
 
-def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: bool, rounds: int) -> dict[str, Any]:
+def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: bool, rounds: int, env_id: str = "CheetahRun") -> dict[str, Any]:
     """One row at ``num_envs``: native, bare references and (optionally) MJX-JAX.
 
     The runners alternate for ``rounds`` rounds (this CPU's speed drifts by tens of
     percent between minutes); rates are medians, ratios the medians of per-round ratios.
     """
     threads = threads or native.default_threads()
-    ours, compile_s = raw_step_runner(num_envs, steps, "native", threads)
+    ours, compile_s = raw_step_runner(num_envs, steps, "native", threads, env_id=env_id)
     runners = {
         "native": (ours, steps),
-        "bare": (bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_NONE), persistent=False), steps),
-        "bare_vel": (bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_VEL), persistent=True), steps),
+        "bare": (bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_NONE), False, env_id=env_id), steps),
+        "bare_vel": (bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_VEL), True, env_id=env_id), steps),
     }
     jax_compile = None
     if with_jax:
-        jax_run, jax_compile = raw_step_runner(num_envs, jax_steps, "jax", threads)
+        jax_run, jax_compile = raw_step_runner(num_envs, jax_steps, "jax", threads, env_id=env_id)
         runners["jax"] = (jax_run, jax_steps)
     rates: dict[str, list[float]] = {k: [] for k in runners}
     for _ in range(rounds):
@@ -80,7 +88,7 @@ def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: b
     median = lambda k: float(np.median(rates[k]))  # noqa: E731
     ratio = lambda ref: float(np.median(np.asarray(rates["native"]) / np.asarray(rates[ref])))  # noqa: E731
     row: dict[str, Any] = {
-        "kind": "raw_step", "impl": "native", "num_envs": num_envs, "threads": threads, "rounds": rounds,
+        "kind": "raw_step", "env_id": env_id, "impl": "native", "num_envs": num_envs, "threads": threads, "rounds": rounds,
         "ours_steps_per_s": median("native"),
         "reference_steps_per_s": median("bare"),
         "ratio": ratio("bare"),
@@ -99,7 +107,7 @@ def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: b
 def _print_row(r: dict[str, Any]) -> None:
     jax_cols = (f"{r['jax_steps_per_s']:>10,.0f} {r['ratio_vs_jax']:>7.1f}x" if "jax_steps_per_s" in r
                 else f"{'-':>10} {'-':>8}")
-    print(f"{r['num_envs']:>6} {r['threads']:>4} {r['ours_steps_per_s']:>11,.0f} {r['reference_steps_per_s']:>11,.0f} "
+    print(f"{r['env_id']:>18} {r['num_envs']:>6} {r['threads']:>4} {r['ours_steps_per_s']:>11,.0f} {r['reference_steps_per_s']:>11,.0f} "
           f"{r['ratio']:>6.2f}x {r['reference_vel_steps_per_s']:>11,.0f} {r['ratio_vs_reference_vel']:>6.2f}x {jax_cols}",
           flush=True)
 
@@ -109,6 +117,7 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="JSON file to write")
     p.add_argument("--envs", default="256,1024,4096")
+    p.add_argument("--env-ids", default="CheetahRun", help="comma-separated env ids (e.g. FetchReach,FetchPush,FetchPickAndPlace,FetchSlide)")
     p.add_argument("--threads", type=int, default=0, help="0: every available core")
     p.add_argument("--steps", type=int, default=300, help="timed steps per native/bare measurement")
     p.add_argument("--jax-steps", type=int, default=50, help="timed steps per MJX-JAX measurement")
@@ -117,12 +126,13 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.native_throughput"] + sys.argv[1:])}
     print(f"device: {base['device']}")
-    print(f"{'envs':>6} {'thr':>4} {'native':>11} {'bare':>11} {'ratio':>7} {'bare+vel':>11} {'ratio':>7} {'mjx-jax':>10} {'native/jax':>8}")
+    print(f"{'env':>18} {'envs':>6} {'thr':>4} {'native':>11} {'bare':>11} {'ratio':>7} {'bare+vel':>11} {'ratio':>7} {'mjx-jax':>10} {'native/jax':>8}")
     rows = []
-    for n in [int(x) for x in args.envs.split(",") if x]:
-        rows.append(dict(base, **measure(n, args.steps, args.jax_steps, args.threads, not args.no_jax, args.rounds)))
-        _print_row(rows[-1])
-        _write(args.out, rows)
+    for env_id in [e for e in args.env_ids.split(",") if e]:
+        for n in [int(x) for x in args.envs.split(",") if x]:
+            rows.append(dict(base, **measure(n, args.steps, args.jax_steps, args.threads, not args.no_jax, args.rounds, env_id)))
+            _print_row(rows[-1])
+            _write(args.out, rows)
     print(f"wrote {args.out}")
 
 

@@ -122,14 +122,14 @@ def start_states(env, num_envs: int, seed: int = 0):
     return _block(jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, num_envs)))
 
 
-def raw_step_runner(num_envs: int, steps: int, impl: str = "jax", threads: int = 0, seed: int = 0):
+def raw_step_runner(num_envs: int, steps: int, impl: str = "jax", threads: int = 0, seed: int = 0, env_id: str = "CheetahRun"):
     """A timed runner of ``jit(scan(vmap(env.step)))`` with random actions, and its compile time.
 
     Each call of the runner continues from where the last one stopped and returns its wall time.
     """
     import mjxrl
 
-    env = mjxrl.make("CheetahRun", impl=impl, threads=threads)
+    env = mjxrl.make(env_id, impl=impl, threads=threads)
     key = jax.random.split(jax.random.PRNGKey(seed))[0]
     state = start_states(env, num_envs, seed)
     step = jax.vmap(env.step)

@@ -5,15 +5,23 @@ function drives our envs and the gymnasium-robotics reference (parity tests). Ea
 stateless: the phase (approach, descend, grasp, carry, ...) is decided from the
 geometry every step, so an expert recovers when a phase goes wrong.
 
-Measured success (``mjxrl.experts.evaluate``, native physics, 1000 episodes, seed 0;
-reproduce with ``python -m benchmarks.expert_success``):
+Measured success (native physics, 1000 episodes, seed 0; floors asserted in
+``tests/test_fetch.py``; reproduce with ``python -m benchmarks.expert_success --episodes
+1000 --out benchmarks/results/cpu_expert_success.json``):
 
-==================  =========
-FetchReach          1.000
-FetchPush           see NOTES
-FetchPickAndPlace   see NOTES
-FetchSlide          see NOTES
-==================  =========
+==================  =======  =====
+task                success  floor
+==================  =======  =====
+FetchReach          1.000    0.99
+FetchPush           0.920    0.90
+FetchPickAndPlace   0.977    0.90
+FetchSlide          0.370    0.30
+==================  =======  =====
+
+Failure modes: Push loses the object when a push starts off-centre and the object
+turns away (the expert re-approaches, which can run out of steps); Slide strikes once
+at the speed Coulomb friction needs, and goals more than ~0.6 m away need more than
+the arm's 1.25 m/s.
 """
 
 from __future__ import annotations

@@ -9,13 +9,16 @@ Protocol (stdin/stdout, binary): every message, both ways, is an 8-byte little-e
 length followed by that many bytes of an ``.npz`` archive (``np.savez``; strings are
 0-d unicode arrays, nothing is pickled). Requests carry ``cmd``:
 
-* ``reset``: ``env_id`` (e.g. ``FetchPush-v4``), ``num_envs`` K, ``seed`` base. Makes
-  K envs (kept for later ``step``s; replaces the previous set) and resets env i with
-  seed ``base + i``. Reply, stacked over envs: ``qpos`` (K, nq), ``qvel`` (K, nv)
+* ``reset``: ``env_id`` (e.g. ``FetchPush-v4``), ``num_envs`` K, ``seed`` base. Takes
+  K envs (the set later ``step``s advance; made on first use and kept for reuse, which
+  is exact: a reset with a seed does not depend on the env's past) and resets env i
+  with seed ``base + i``. Reply, stacked over envs: ``qpos`` (K, nq), ``qvel`` (K, nv)
   (``data.qpos``/``data.qvel``, the reference's full state, base slides included),
   ``goal``, ``initial_gripper_xpos``, ``height_offset`` (0 without an object),
   ``observation``, ``achieved_goal``, ``desired_goal``, ``time``; and the model's
   ``joint_names``, ``jnt_qposadr``, ``jnt_dofadr``.
+* ``sample``: as ``reset`` but on one spare env reset K times (fast for start-state
+  statistics); leaves the set of ``reset`` untouched.
 * ``step``: ``action`` (K, 4). Steps every env once (the unwrapped env: no time limit,
   so any number of steps works). Reply: ``observation``, ``achieved_goal``,
   ``desired_goal``, ``reward``, ``is_success`` (float), ``qpos``, ``qvel``.
@@ -72,26 +75,40 @@ class Oracle:
         gym.register_envs(gymnasium_robotics)
         self._gym = gym
         self.envs: list = []
+        self.pools: dict[tuple[str, str], list] = {}
 
-    def reset(self, env_id: str, num_envs: int, seed: int) -> dict:
-        for e in self.envs:
-            e.close()
-        self.envs = [self._gym.make(env_id).unwrapped for _ in range(num_envs)]
+    def _make(self, env_id: str, count: int, tag: str = "") -> list:
+        pool = self.pools.setdefault((env_id, tag), [])
+        while len(pool) < count:
+            pool.append(self._gym.make(env_id).unwrapped)
+        return pool[:count]
+
+    @staticmethod
+    def _reset_one(env, seed: int, out: dict) -> None:
+        obs, _ = env.reset(seed=seed)
+        out["qpos"].append(env.data.qpos.copy())
+        out["qvel"].append(env.data.qvel.copy())
+        out["goal"].append(np.asarray(env.goal, np.float64).copy())
+        out["initial_gripper_xpos"].append(np.asarray(env.initial_gripper_xpos, np.float64).copy())
+        out["height_offset"].append(float(env.height_offset) if env.has_object else 0.0)
+        out["time"].append(float(env.data.time))
+        for k in ("observation", "achieved_goal", "desired_goal"):
+            out[k].append(obs[k])
+
+    def reset(self, env_id: str, num_envs: int, seed: int, sample: bool = False) -> dict:
         out: dict[str, list] = {k: [] for k in (
             "qpos", "qvel", "goal", "initial_gripper_xpos", "height_offset", "time",
             "observation", "achieved_goal", "desired_goal")}
-        for i, env in enumerate(self.envs):
-            obs, _ = env.reset(seed=seed + i)
-            out["qpos"].append(env.data.qpos.copy())
-            out["qvel"].append(env.data.qvel.copy())
-            out["goal"].append(np.asarray(env.goal, np.float64).copy())
-            out["initial_gripper_xpos"].append(np.asarray(env.initial_gripper_xpos, np.float64).copy())
-            out["height_offset"].append(float(getattr(env, "height_offset", 0.0)) if env.has_object else 0.0)
-            out["time"].append(float(env.data.time))
-            for k in ("observation", "achieved_goal", "desired_goal"):
-                out[k].append(obs[k])
+        if sample:
+            (env,) = self._make(env_id, 1, "sample")
+            for i in range(num_envs):
+                self._reset_one(env, seed + i, out)
+        else:
+            self.envs = self._make(env_id, num_envs)
+            for i, env in enumerate(self.envs):
+                self._reset_one(env, seed + i, out)
         reply = {k: np.stack([np.asarray(v) for v in vals]) for k, vals in out.items()}
-        m = self.envs[0].model
+        m = env.model
         reply["joint_names"] = np.array([m.joint(j).name for j in range(m.njnt)])
         reply["jnt_qposadr"] = np.asarray(m.jnt_qposadr)
         reply["jnt_dofadr"] = np.asarray(m.jnt_dofadr)
@@ -128,6 +145,8 @@ def serve(inp, out) -> None:
             cmd = str(msg["cmd"])
             if cmd == "reset":
                 reply = oracle.reset(str(msg["env_id"]), int(msg["num_envs"]), int(msg["seed"]))
+            elif cmd == "sample":
+                reply = oracle.reset(str(msg["env_id"]), int(msg["num_envs"]), int(msg["seed"]), sample=True)
             elif cmd == "step":
                 reply = oracle.step(msg["action"])
             elif cmd == "replay":

@@ -117,6 +117,9 @@ class Oracle:
     def reset(self, env_id: str, num_envs: int, seed: int) -> dict:
         return self.call("reset", env_id=np.array(env_id), num_envs=np.array(num_envs), seed=np.array(seed))
 
+    def sample(self, env_id: str, num: int, seed: int) -> dict:
+        return self.call("sample", env_id=np.array(env_id), num_envs=np.array(num), seed=np.array(seed))
+
     def step(self, action: np.ndarray) -> dict:
         return self.call("step", action=np.asarray(action, np.float64))
 
@@ -242,15 +245,21 @@ def obs_groups(n_obs: int) -> dict[str, list[int]]:
 
 
 def group_deviations(ours: np.ndarray, ref: np.ndarray) -> dict[str, np.ndarray]:
-    """Per group, the max abs difference per step (T,) over envs and dimensions
-    (rotations wrapped to [-pi, pi])."""
+    """Per group, the max abs difference over its dimensions, (K, T + 1) (rotations
+    wrapped to [-pi, pi])."""
     out = {}
     for name, idx in obs_groups(ref.shape[-1]).items():
         d = ours[..., idx] - ref[..., idx]
         if name == "rotation":
             d = (d + np.pi) % (2 * np.pi) - np.pi
-        out[name] = np.abs(d).max(axis=(0, 2))
+        out[name] = np.abs(d).max(axis=-1)
     return out
+
+
+def summarize(dev: np.ndarray) -> dict[str, float]:
+    """``step1``: max over envs after the first step (one step from identical states);
+    ``median``: median over envs of each env's max over the run; ``max``: overall."""
+    return {"step1": float(dev[:, 1].max()), "median": float(np.median(dev.max(axis=1))), "max": float(dev.max())}
 
 
 # -- observation tracking -------------------------------------------------------------------
@@ -259,32 +268,56 @@ TRACK_ENVS = 16
 TRACK_STEPS = 20
 TRACK_SEED = 1000
 
-# Tolerances on the max abs deviation over 16 envs x 20 random-action steps. The two
-# sides cannot agree exactly: the reference runs MuJoCo 3.3.7 with a 100/50 Newton
-# solver, the full collision set and 1 mm robot margins; we run MuJoCo 4.x, 10/10
-# iterations, fingers/object/table contacts only, no margins, and a prism puck on
-# Slide (fetch.py's "Deviations"). Even the unmodified reference XML gives different
-# trajectories on the two MuJoCo versions (1.8 cm of gripper offset after the 10-step
-# settle in Push). The mocap is re-anchored on the gripper each step, so the offset
-# does not accumulate; each step's gripper motion differs by a few mm of mocap-weld
-# lag. Values: measured maxima (see MEASURED below) with about 1.5-2x headroom, rounded
-# up, so a wrong constant (a 5 cm action scale is 5 cm per step, rotations,
-# velocities x dt) still fails.
-# fmt: off
-TRACK_TOL = {
-    #                    position rel_pos fingers rotation lin_vel ang_vel finger_vel
-    "FetchReach":        dict(position=None, fingers=None, lin_velocity=None, finger_velocity=None),
-    "FetchPush":         dict(position=None, rel_position=None, fingers=None, rotation=None, lin_velocity=None,
-                              ang_velocity=None, finger_velocity=None),
-    "FetchPickAndPlace": dict(position=None, rel_position=None, fingers=None, rotation=None, lin_velocity=None,
-                              ang_velocity=None, finger_velocity=None),
-    "FetchSlide":        dict(position=None, rel_position=None, fingers=None, rotation=None, lin_velocity=None,
-                              ang_velocity=None, finger_velocity=None),
+# Why the two sides cannot agree exactly: the reference runs MuJoCo 3.3.7 with the full
+# collision set and 1 mm robot margins; we run MuJoCo 4.x with fingers/object/table
+# contacts only, no margins, a fixed base and a prism puck on Slide (fetch.py,
+# "Deviations"). Measured, from identical states and actions (16 envs, 20 steps):
+#
+# * The version alone moves the gripper: the unmodified reference XML stepped by hand
+#   in MuJoCo 4.0.1 from the oracle's states departs from 3.3.7 by 0.4-1.8 mm after one
+#   step and 6-7 mm after 20 (max over envs); ours departs by 1.0-1.9 mm and 7-9 mm, and
+#   from that MuJoCo-4 replica by only 1-2 mm (PickAndPlace 4 mm: its observation
+#   timing deviation). The mocap is re-anchored on the gripper every step, so the
+#   per-step difference (~0.4 mm) accumulates only linearly: ~6 mm median at step 20.
+#   (Newton 100/50 instead of our 10/10 changes none of these digits.)
+# * Object contacts are chaotic: an env where the gripper grazes the object in one
+#   simulator and not in the other (4 of 16 in Push) diverges by centimetres and up to
+#   1 rad. So the tight check is on the median over envs of each env's max deviation;
+#   the overall max gets a loose bound that still catches a wrong scale or layout.
+# * Slide: MuJoCo 3.3.7 sinks the reference's cylinder puck 6.5 mm into the table
+#   (4.0.1 settles the same XML at the right height, 0.420) and the puck rocks there
+#   (period 3 control steps, ~2.3 rad/s peak about x) while it yaws at ~0.34 rad/s and
+#   creeps ~1 mm per 10 steps, untouched. Started from that sunken state our prism
+#   pops up 6.5 mm and rests. Slide's position, rotation and angular-velocity
+#   tolerances are therefore set by the reference's puck artefact, not by us.
+#
+# Measured medians (seeds 1000, 2000, 3000; max of the three), tolerance ~2x that:
+#   Reach   position 6.2e-3  lin_vel 6.4e-4  finger_vel 2.1e-5 (fingers blocked: 0)
+#   Push    position 6.4e-3  rel 6.4e-3  lin_vel 2.1e-3  finger_vel 9.8e-4  rot/ang 0 (untouched)
+#   PnP     position 6.8e-3  rel 6.8e-3  fingers 7.3e-5  lin_vel 9.8e-4  finger_vel 1.1e-4
+#   Slide   position 6.5e-3  rel 7.4e-3  rotation 0.20  lin_vel 4.0e-3  ang_vel 0.093
+# Step 1 grip position (one step from identical states): max 1.0/1.7/2.2/1.8e-3 m.
+# Overall max (contact chaos): positions up to 7.3e-2 m (Slide, seed 3000; 1.6e-2 at
+# the test seed), lin_vel up to 3.4e-2 (x dt), rotations up to 1.1 rad.
+# An action-scale, observation-layout or dt-scaling bug shows up as >= 5 mm per step
+# in the gripper or a factor in a velocity, far outside these.
+STEP1_GRIP_TOL = 4e-3
+MEDIAN_TOL = {
+    "FetchReach": dict(position=0.012, fingers=1e-6, lin_velocity=1.5e-3, finger_velocity=1e-4),
+    "FetchPush": dict(position=0.012, rel_position=0.012, fingers=1e-6, rotation=1e-3, lin_velocity=5e-3,
+                      ang_velocity=1e-3, finger_velocity=2.5e-3),
+    "FetchPickAndPlace": dict(position=0.014, rel_position=0.014, fingers=3e-4, rotation=1e-3, lin_velocity=2.5e-3,
+                              ang_velocity=1e-3, finger_velocity=3e-4),
+    "FetchSlide": dict(position=0.012, rel_position=0.015, fingers=1e-6, rotation=0.4, lin_velocity=8e-3,
+                       ang_velocity=0.2, finger_velocity=2.5e-3),
 }
-# fmt: on
+# loose bounds on the overall max: two full action steps of position, 2.5 m/s
+MAX_TOL = dict(position=0.1, rel_position=0.1, lin_velocity=0.1)
 
 
 def tracking_run(env, oracle: Oracle, task: str, n: int = TRACK_ENVS, steps: int = TRACK_STEPS, seed: int = TRACK_SEED):
+    """Oracle reset + replay and our replay from the matched starts; observation dicts
+    with a time axis (K, T + 1, ...), the reset first."""
     ref0 = oracle.reset(f"{task}-v4", n, seed)
     starts = matched_starts(env, ref0)
     actions = np.random.default_rng(seed).uniform(-1.0, 1.0, (n, steps, 4))
@@ -297,16 +330,170 @@ def tracking_run(env, oracle: Oracle, task: str, n: int = TRACK_ENVS, steps: int
 @pytest.mark.parametrize("task", TASKS)
 def test_observation_tracking(task, oracle, fetch_envs):
     env = fetch_envs[task]
-    ours, ref, ref0 = tracking_run(env, oracle, task)
-    # the reset observation is a function of the matched state: float32-exact
-    np.testing.assert_allclose(ours["observation"][:, 0], ref["observation"][:, 0], atol=2e-5)
+    ours, ref, _ = tracking_run(env, oracle, task)
+    # the reset observation is a function of the matched state: exact up to float32
+    np.testing.assert_allclose(ours["observation"][:, 0], ref["observation"][:, 0], atol=1e-5)
     np.testing.assert_allclose(ours["desired_goal"], ref["desired_goal"], atol=1e-6)
-    np.testing.assert_allclose(ours["achieved_goal"], ref["achieved_goal"],
-                               atol=TRACK_TOL[task]["position"] or np.inf)
     dev = group_deviations(ours["observation"], ref["observation"])
-    print(f"\n{task}: max abs deviation by group (reset, step 1, step 5, step {TRACK_STEPS}, all)")
+    dev["achieved_goal"] = np.abs(ours["achieved_goal"] - ref["achieved_goal"]).max(axis=-1)
+    tol = dict(MEDIAN_TOL[task], achieved_goal=MEDIAN_TOL[task]["position"])
+    step1_grip = float(np.abs(ours["observation"][:, 1, :3] - ref["observation"][:, 1, :3]).max())
+    print(f"\n{task}: max abs deviation over {TRACK_ENVS} envs x {TRACK_STEPS} steps; step-1 grip {step1_grip:.2e}")
+    failures = []
     for name, d in dev.items():
-        print(f"  {name:16s} {d[0]:.2e} {d[1]:.2e} {d[5]:.2e} {d[-1]:.2e} {d.max():.2e}")
-    for name, tol in TRACK_TOL[task].items():
-        if tol is not None:
-            assert dev[name].max() <= tol, f"{task} {name}: deviation {dev[name].max():.3g} > {tol}"
+        s = summarize(d)
+        print(f"  {name:16s} step1 {s['step1']:.2e}  median {s['median']:.2e} (tol {tol[name]:.1e})  max {s['max']:.2e}")
+        if not s["median"] <= tol[name]:
+            failures.append(f"{name} median {s['median']:.3g} > {tol[name]}")
+        if name in MAX_TOL and not s["max"] <= MAX_TOL[name]:
+            failures.append(f"{name} max {s['max']:.3g} > {MAX_TOL[name]}")
+    if not step1_grip <= STEP1_GRIP_TOL:
+        failures.append(f"step-1 grip {step1_grip:.3g} > {STEP1_GRIP_TOL}")
+    assert not failures, f"{task}: " + "; ".join(failures)
+
+
+# -- start distribution ------------------------------------------------------------------
+
+SAMPLE_N = 1000
+SAMPLE_SEED = 5000
+P_FALSE = 1e-6  # per compared statistic; the bounds below fail a correct env this rarely
+
+
+def mean_tol(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """5 standard errors of the difference of two sample means (P(false alarm) ~6e-7)."""
+    return 5.0 * np.sqrt(a.var(axis=0) / len(a) + b.var(axis=0) / len(b))
+
+
+def extreme_tol(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Bound on |min_a - min_b| (and max): for n uniform draws over a range of width w
+    the sample minimum lies within w ln(1/p) / n of the true one with probability 1 - p
+    (P(gap > t) = (1 - t/w)^n). Rejection sampling only raises the density at the
+    edges, so this stays conservative for the object placement."""
+    w = np.maximum(a.max(axis=0) - a.min(axis=0), b.max(axis=0) - b.min(axis=0))
+    n = min(len(a), len(b))
+    return w * np.log(1.0 / P_FALSE) / n
+
+
+def compare_samples(name: str, ours: np.ndarray, ref: np.ndarray, failures: list) -> None:
+    ours, ref = np.atleast_2d(ours.T).T, np.atleast_2d(ref.T).T
+    mt, et = mean_tol(ours, ref), extreme_tol(ours, ref)
+    stats = {"mean": (ours.mean(0), ref.mean(0), mt), "min": (ours.min(0), ref.min(0), et),
+             "max": (ours.max(0), ref.max(0), et)}
+    for stat, (a, b, t) in stats.items():
+        print(f"  {name:14s} {stat:4s} ours {np.array2string(a, precision=4)} ref {np.array2string(b, precision=4)} "
+              f"tol {np.array2string(t, precision=4)}")
+        if not np.all(np.abs(a - b) <= t):
+            failures.append(f"{name} {stat}: ours {a} ref {ref} (tol {t})")
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_start_distribution(task, oracle, fetch_envs):
+    env = fetch_envs[task]
+    m = env.physics.mj_model
+    ref = oracle.sample(f"{task}-v4", SAMPLE_N, SAMPLE_SEED)
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(SAMPLE_SEED), SAMPLE_N))
+    goal = np.asarray(states.task.goal, np.float64)
+    qpos = np.asarray(states.task.start.qpos, np.float64)
+    grip = np.asarray(env.initial_gripper_xpos, np.float64)
+    ref_grip = ref["initial_gripper_xpos"]
+    assert np.ptp(ref_grip, axis=0).max() == 0.0  # one settled start per task
+    print(f"\n{task}: {SAMPLE_N} starts each; initial gripper ours {grip.round(4)} ref {ref_grip[0].round(4)}")
+    # The anchors differ by the settle (see the tracking notes): the unmodified XML in
+    # MuJoCo 4.0.1 settles where we do (Push 1.363 vs 1.346 in 3.3.7, Slide 1.013 vs
+    # 0.993 in x; Reach and PickAndPlace, whose fingers stay off the table, agree to
+    # 3e-5). Bound: 2.5 cm.
+    np.testing.assert_allclose(grip, ref_grip[0], atol=0.025)
+    failures: list[str] = []
+    compare_samples("goal-grip xy", goal[:, :2] - grip[:2], ref["goal"][:, :2] - ref_grip[:, :2], failures)
+    if env.task.has_object:
+        ref_h = ref["height_offset"][0]
+        print(f"  height_offset ours {float(env.height_offset):.5f} ref {ref_h:.5f}")
+        # Push/PickAndPlace 0.42489 vs 0.42470 (also the XML in 4.0.1: version);
+        # Slide 0.42000 vs 0.41354: the 3.3.7 cylinder sinks (tracking notes). 1 cm.
+        assert abs(float(env.height_offset) - ref_h) < 0.01
+        compare_samples("goal z-height", goal[:, 2] - float(env.height_offset), ref["goal"][:, 2] - ref_h, failures)
+        names = [str(n) for n in ref["joint_names"]]
+        ref_adr = int(ref["jnt_qposadr"][names.index("object0:joint")])
+        adr = int(m.jnt_qposadr[m.joint("object0:joint").id])
+        obj, ref_obj = qpos[:, adr : adr + 2] - grip[:2], ref["qpos"][:, ref_adr : ref_adr + 2] - ref_grip[:, :2]
+        compare_samples("object-grip xy", obj, ref_obj, failures)
+        d, ref_d = np.linalg.norm(obj, axis=1), np.linalg.norm(ref_obj, axis=1)
+        print(f"  object-grip distance min ours {d.min():.4f} ref {ref_d.min():.4f}")
+        if d.min() < 0.1 - 1e-6 or ref_d.min() < 0.1 - 1e-6:
+            failures.append(f"object within 0.1 of the gripper: ours {d.min()} ref {ref_d.min()}")
+        if env.task.target_in_the_air:  # half the goals lifted by U(0, 0.45)
+            lift, ref_lift = goal[:, 2] - float(env.height_offset), ref["goal"][:, 2] - ref_h
+            up, ref_up = lift > 1e-6, ref_lift > 1e-9
+            p = 0.5 * (up.mean() + ref_up.mean())
+            tol = 5.0 * np.sqrt(p * (1 - p) * 2 / SAMPLE_N)
+            print(f"  lifted fraction ours {up.mean():.3f} ref {ref_up.mean():.3f} tol {tol:.3f}")
+            if abs(up.mean() - ref_up.mean()) > tol:
+                failures.append(f"lifted fraction ours {up.mean()} ref {ref_up.mean()}")
+            compare_samples("lift (lifted)", lift[up], ref_lift[ref_up], failures)
+    else:
+        compare_samples("goal-grip z", goal[:, 2] - grip[2], ref["goal"][:, 2] - ref_grip[:, 2], failures)
+    assert not failures, f"{task}: " + "; ".join(failures)
+
+
+# -- expert success -------------------------------------------------------------------------
+
+EXPERT_SEED = 7000
+SUCCESS_MARGIN = 0.05  # allowed true difference of success rates
+
+
+def oracle_expert(oracle: Oracle, task: str, n: int, seed: int, steps: int = 50):
+    """Our expert in lockstep in the reference: n episodes of ``steps``; returns the
+    final-step success (n,) and the oracle's reset reply (for matched starts)."""
+    policy = jax.jit(jax.vmap(experts.get(task)))
+    keys = jax.random.split(jax.random.key(seed), n)
+    ref0 = obs = oracle.reset(f"{task}-v4", n, seed)
+    for _ in range(steps):
+        action = policy({k: jnp.asarray(obs[k], jnp.float32) for k in ("observation", "desired_goal", "achieved_goal")}, keys)
+        obs = oracle.step(np.asarray(action, np.float64))
+    return obs["is_success"], ref0
+
+
+def our_expert_from(env, task: str, starts: core.EpisodeStart, seed: int) -> np.ndarray:
+    """Our expert from given starts (the paired comparison); final-step success (n,)."""
+    policy = experts.get(task)
+    keys = jax.random.split(jax.random.key(seed), starts.goal.shape[0])
+
+    def one(start, key):
+        s0 = env.reset_to(start, key)
+        last = jax.lax.fori_loop(0, env.episode_length, lambda _, s: env.step(s, policy(s.obs, key)), s0)
+        return last.metrics["success"]
+
+    return np.asarray(jax.jit(jax.vmap(one))(starts, keys))
+
+
+def expert_check(task, oracle, env, n_oracle: int, n_ours: int) -> None:
+    ref_succ, ref0 = oracle_expert(oracle, task, n_oracle, EXPERT_SEED)
+    paired = our_expert_from(env, task, matched_starts(env, ref0), EXPERT_SEED)
+    ours = experts.evaluate(env, experts.get(task), jax.random.key(EXPERT_SEED), n_ours)
+    p_ref, p_paired = float(ref_succ.mean()), float(paired.mean())
+    # Unpaired (our sampler vs the reference's): binomial standard error of the
+    # difference from the pooled rate, 3 of them (one-sided ~1e-3) on top of the margin.
+    pool = (p_ref * n_oracle + ours * n_ours) / (n_oracle + n_ours)
+    se = np.sqrt(max(pool * (1 - pool), 0.5 / n_oracle) * (1 / n_oracle + 1 / n_ours))
+    tol = SUCCESS_MARGIN + 3 * se
+    # Paired (the same starts, so only the physics differ): the difference of rates is
+    # the mean of per-episode differences in {-1, 0, 1}; its standard error comes from
+    # the discordant episodes.
+    diff = paired - ref_succ
+    se_paired = max(float(diff.std()), 1.0 / n_oracle) / np.sqrt(n_oracle)
+    tol_paired = SUCCESS_MARGIN + 3 * se_paired
+    print(f"\n{task}: expert success oracle {p_ref:.3f} (n={n_oracle}), ours on the same starts {p_paired:.3f} "
+          f"(discordant {int(np.abs(diff).sum())}; tol {tol_paired:.3f}), ours evaluate {ours:.3f} (n={n_ours}; tol {tol:.3f})")
+    assert abs(p_paired - p_ref) <= tol_paired, f"{task} paired: ours {p_paired} oracle {p_ref} > {tol_paired:.3f}"
+    assert abs(ours - p_ref) <= tol, f"{task}: ours {ours} oracle {p_ref} > {tol:.3f}"
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_success(task, oracle, fetch_envs):
+    expert_check(task, oracle, fetch_envs[task], n_oracle=100, n_ours=200)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_success_large(task, oracle, fetch_envs):
+    expert_check(task, oracle, fetch_envs[task], n_oracle=500, n_ours=1000)
