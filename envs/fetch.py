@@ -79,6 +79,13 @@ ROT_INCREMENT = (1.0, 0.0, 1.0, 0.0)
 OBJECT_MIN_DIST = 0.1  # object start resampled while closer than this to the gripper (xy)
 PUCK_SIDES = 24
 _EPS4 = float(np.finfo(np.float64).eps * 4.0)
+# collision groups (contype = conaffinity): fingers touch the object and the table-top
+# plane; the object touches the fingers, the table box and the floor
+_OBJECT_BIT, _TABLE_BIT, _TOP_BIT = 1, 2, 4
+_FINGERS = _OBJECT_BIT | _TOP_BIT
+_OBJECT = _OBJECT_BIT | _TABLE_BIT
+_TABLE = _TABLE_BIT
+_TABLE_TOP = _TOP_BIT
 # derived fields the env reads (native backend copies just these)
 FIELDS = ("xpos", "xquat", "site_xpos", "site_xmat", "cvel", "subtree_com")
 
@@ -166,15 +173,31 @@ def build_spec(task: FetchTaskSpec, config: FetchConfig) -> mujoco.MjSpec:
     base.pos = np.asarray(base.pos) + np.asarray(task.base_slides)
     for i in range(3):
         spec.delete(spec.joint(f"robot0:slide{i}"))
-    colliding = {"robot0:r_gripper_finger_link", "robot0:l_gripper_finger_link", "object0", "table0", "floor0"}
     for geom in spec.geoms:
-        if geom.type == mujoco.mjtGeom.mjGEOM_MESH or geom.name not in colliding:
-            geom.contype = geom.conaffinity = 0
+        geom.contype = geom.conaffinity = 0  # visual only unless given a group below
         if geom.type == mujoco.mjtGeom.mjGEOM_MESH:
             geom.margin = 0.0
-    for geom in spec.geoms:  # the table of push/pick_and_place has no name
-        if geom.parent.name == "table0":
-            geom.contype = geom.conaffinity = 1
+    table = next(g for g in spec.geoms if g.parent.name == "table0")  # unnamed in push/pick_and_place
+    for geom, group in [
+        (spec.geom("robot0:r_gripper_finger_link"), _FINGERS),
+        (spec.geom("robot0:l_gripper_finger_link"), _FINGERS),
+        (spec.geom("object0"), _OBJECT),
+        (table, _TABLE),
+        (spec.geom("floor0"), _TABLE),
+    ]:
+        if geom is not None:  # Reach has no object
+            geom.contype = geom.conaffinity = group
+    # the fingers meet the table top as a plane: MJX's box-box contact puts the point on a
+    # face instead of mid-penetration as MuJoCo does, and with the fingers pressed onto the
+    # table (the reference's start pose) that alone moved the grip ~2 cm between backends
+    # within one step (plane-box contacts agree)
+    top = np.asarray(table.pos) if table.parent.name == "world" else np.asarray(table.parent.pos) + np.asarray(table.pos)
+    spec.worldbody.add_geom(
+        name="table0_top", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[table.size[0], table.size[1], 1.0],
+        pos=[top[0], top[1], top[2] + table.size[2]], contype=_TABLE_TOP, conaffinity=_TABLE_TOP,
+        rgba=[0, 0, 0, 0], friction=table.friction, condim=table.condim,
+    )
+    spec.compiler.fusestatic = True  # jointless bodies (cameras, table, ...) deepen MJX's kinematic tree
     if task.xml == "slide.xml":
         puck = spec.geom("object0")
         radius, half_height = float(puck.size[0]), float(puck.size[1])
@@ -368,9 +391,8 @@ class FetchEnv(core.Env):
         ctrl = data.qpos[self._act_qpos] + action[3] if self.physics.mj_model.nu else jnp.zeros(0)
         mocap_pos = (data.xpos[self._gripper_body] + MAX_POS_DELTA * action[:3])[None]
         mocap_quat = (data.xquat[self._gripper_body] + jnp.asarray(ROT_INCREMENT))[None]
-        data = physics.step(self.physics, data, ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat)
-        if self.task.block_gripper:
-            data = physics.set_state(self.physics, data, qpos=data.qpos.at[self._fingers_qpos].set(0.0))
+        pin = (self._fingers_qpos, jnp.zeros(2)) if self.task.block_gripper else None  # fingers held shut
+        data = physics.step(self.physics, data, ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat, pin_qpos=pin)
         goal = state.task.goal
         achieved = self.achieved_goal(data)
         return state.replace(

@@ -202,7 +202,15 @@ def forward(phys: Physics, data, params: Params = None):
     return mjx.forward(_model(phys, params), data)
 
 
-def step(phys: Physics, data, ctrl: jax.Array, params: Params = None, **inputs: jax.Array):
+def step(
+    phys: Physics,
+    data,
+    ctrl: jax.Array,
+    params: Params = None,
+    *,
+    pin_qpos: tuple[Any, jax.Array] | None = None,
+    **inputs: jax.Array,
+):
     """Advance one control step (``n_substeps`` physics steps) holding ``ctrl``.
 
     ``inputs`` sets other user inputs for the step (``mocap_pos``, ``mocap_quat``,
@@ -211,13 +219,21 @@ def step(phys: Physics, data, ctrl: jax.Array, params: Params = None, **inputs: 
     then ``mj_step1`` (dm_control's legacy order): the same work as one ``mjx.step``,
     but the derived fields end up describing the new state. ``data`` must come from
     :func:`reset_data`, :func:`set_state` or :func:`step`.
+
+    ``pin_qpos=(indices, values)`` sets those ``qpos`` entries after the last physics
+    step, and the derived fields describe the pinned state (a blocked gripper: the same
+    result as :func:`set_state` after the step, without a second forward pass on MJX).
     """
     inputs = {"ctrl": ctrl, **inputs}
     unknown = [k for k in inputs if k not in ("ctrl", "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied")]
     if unknown:
         raise ValueError(f"unknown step inputs {unknown}; valid: ctrl, mocap_pos, mocap_quat, qfrc_applied, xfrc_applied")
+    pin = (lambda q: q) if pin_qpos is None else (lambda q: q.at[pin_qpos[0]].set(pin_qpos[1]))
     if phys.impl == "native":
-        return phys.sim.run("step", data.state, inputs, params or {})
+        data = phys.sim.run("step", data.state, inputs, params or {})
+        if pin_qpos is not None:
+            data = phys.sim.run("forward", data.state, {"qpos": pin(data.qpos)}, params or {})
+        return data
     m = _model(phys, params)
     for name in ("qfrc_applied", "xfrc_applied"):  # per-step inputs on every backend
         inputs.setdefault(name, jnp.zeros_like(getattr(data, name)))
@@ -225,12 +241,15 @@ def step(phys: Physics, data, ctrl: jax.Array, params: Params = None, **inputs: 
     if phys.impl == "warp":
         for _ in range(phys.n_substeps):
             data = mjx.step(m, data)
-        return mjx.forward(m, data)
+        return mjx.forward(m, data.replace(qpos=pin(data.qpos)))
 
-    def substep(d, _):
-        return _position_velocity(m, _acceleration_integrate(phys, m, d)), None
+    def substep(d, i):
+        d = _acceleration_integrate(phys, m, d)
+        if pin_qpos is not None:  # MuJoCo's forward never writes qacc_warmstart: same state as set_state
+            d = d.replace(qpos=jnp.where(i == phys.n_substeps - 1, pin(d.qpos), d.qpos))
+        return _position_velocity(m, d), None
 
-    data, _ = jax.lax.scan(substep, data, None, length=phys.n_substeps)
+    data, _ = jax.lax.scan(substep, data, jnp.arange(phys.n_substeps))
     return data
 
 
