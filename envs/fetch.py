@@ -23,6 +23,7 @@ distance thresh.  0.05     0.05     0.05          0.05
 ================  =======  =======  ============  ========
 
 Common: 20 substeps of 0.002 s (control dt 0.04 s); 50-step episodes, truncated only.
+(Measured parity with the reference: ``tests/test_fetch_oracle.py``.)
 Action ``a`` in [-1, 1]^4. Each step: the gripper actuators (PickAndPlace only) get
 ``ctrl = finger qpos + a[3]`` (position actuators are relative); the mocap is reset to
 the gripper link's pose and moved by ``0.05 a[:3]`` with the quaternion increment
@@ -45,10 +46,16 @@ Deviations from the reference model (all for MJX; the same model on every backen
     body placed where the slides held it. Observations do not include them.
   * Collisions: only the two finger boxes, the object, the table and the floor collide;
     the arm, head and torso meshes are visual only (163 candidate pairs, 576 contacts in
-    the full scene; 8 pairs here). The reference arm never touches the table in these
-    tasks' workspace, so this changes no contact the tasks rely on.
-  * Margins are 0 on every geom (the reference uses 0.001 on the robot; MJX-JAX rejects
-    mesh margins, and contacts then start 1 mm later).
+    the full scene; 6 pairs here). The reference arm never touches the table in these
+    tasks' workspace, so this changes no contact the tasks rely on. The fingers meet the
+    table as a plane at the table top (MJX-JAX's box-box contact point sits on a face,
+    not mid-penetration as in MuJoCo, which moved the pressed-down gripper apart between
+    backends; beyond the table's edge the plane still holds the fingers up: no task goes
+    there); the floor meets only the object.
+  * Mesh margins are 0 (MJX-JAX rejects them; the meshes do not collide anyway); the
+    boxes keep the reference's 0.001.
+  * Static bodies are fused into the world (``compiler.fusestatic``): 33 -> 17 bodies,
+    which makes MJX's level-by-level kinematics 2x cheaper to compile and 6x to run.
   * Slide's puck (a cylinder, which MJX-JAX cannot collide with a box) is a convex
     24-sided prism mesh of the same radius (0.025), half-height (0.02), mass (2) and
     friction (0.1, 0.005, 0.0001).
