@@ -238,6 +238,10 @@ def step(
     for name in ("qfrc_applied", "xfrc_applied"):  # per-step inputs on every backend
         inputs.setdefault(name, jnp.zeros_like(getattr(data, name)))
     data = _mjx_inputs(data, inputs)
+    if "mocap_pos" in inputs or "mocap_quat" in inputs:
+        # mocap poses feed the position stage (weld residuals, poses): the stages carried
+        # over from the last step describe the old poses, so recompute them (mj_step does)
+        data = _position_velocity(m, data)
     if phys.impl == "warp":
         for _ in range(phys.n_substeps):
             data = mjx.step(m, data)

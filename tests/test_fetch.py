@@ -233,3 +233,21 @@ def test_cli_demos_collect(tmp_path, capsys):
 def test_episode_start_is_core_type(envs):
     start = envs["FetchPush"].sample_start(jax.random.PRNGKey(0))
     assert isinstance(start, core.EpisodeStart) and start.qpos.shape == (envs["FetchPush"].physics.mj_model.nq,)
+
+
+def test_native_agrees_with_mjx_jax_on_reach(envs):
+    """MJX-JAX vs native on FetchReach (no contacts: the arm, the mocap weld and the torso
+    limit), 10 random steps from the same starts. Measured: 5e-4 after one step, 3.8e-3
+    after ten (float32 MJX vs float64 MuJoCo on a stiff weld; the torso starts 3.7 cm
+    inside its limit, as in the reference). Contact-rich tasks are measured in
+    benchmarks/NOTES.md (MJX-JAX compiles too slowly on this CPU for CI)."""
+    native_env, jax_env = envs["FetchReach"], mjxrl.make("FetchReach", impl="jax")
+    keys = jax.random.split(jax.random.PRNGKey(2), 4)
+    actions = jax.random.uniform(jax.random.PRNGKey(3), (10, 4, 4), minval=-1.0, maxval=1.0)
+    out = {}
+    for name, env in (("native", native_env), ("jax", jax_env)):
+        start = jax.vmap(env.reset)(keys)
+        roll = jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a),) * 2, start, actions)[1]
+        out[name] = np.asarray(roll.obs["observation"])
+    diff = np.abs(out["native"] - out["jax"]).max(axis=(1, 2))
+    assert diff[0] < 2e-3 and diff.max() < 1e-2, diff

@@ -264,3 +264,39 @@ def test_warp_agrees_with_native_on_point_mass():
 
         out[impl] = np.asarray(jax.jit(run)(jax.random.key(0), actions))
     np.testing.assert_allclose(out["warp"], out["native"], atol=1e-4)
+
+
+_MOCAP_XML = """
+<mujoco>
+  <option timestep="0.002"/>
+  <worldbody>
+    <body name="target" mocap="true"/>
+    <body name="box" pos="0 0 0.5">
+      <freejoint/>
+      <geom type="box" size="0.05 0.05 0.05" mass="1" contype="0" conaffinity="0"/>
+    </body>
+  </worldbody>
+  <equality><weld body1="target" body2="box" solref="0.02 1"/></equality>
+</mujoco>
+"""
+
+
+@pytest.mark.parametrize("pin", [False, True])
+def test_mocap_moves_and_pinned_joints_agree_on_every_backend(pin):
+    """A mocap pose written for a step acts from that step's first substep on MJX too
+    (its position stage is recomputed), and pinned joints match on both backends."""
+    model = mujoco.MjModel.from_xml_string(_MOCAP_XML)
+    out = {}
+    for impl in ("native", "jax"):
+        phys = physics.load(model, n_substeps=10, impl=impl, fields=("xpos",))
+        data = physics.reset_data(phys, jnp.asarray(model.qpos0), mocap_pos=jnp.array([[0.0, 0.0, 0.5]]))
+        moved = []
+        for target in ([0.05, 0.0, 0.5], [0.05, 0.05, 0.45]):
+            kw = {"pin_qpos": (jnp.array([2]), jnp.array([0.45]))} if pin else {}
+            data = physics.step(phys, data, jnp.zeros(0), mocap_pos=jnp.array([target]), **kw)
+            moved.append(np.asarray(data.xpos[2]))
+        out[impl] = np.stack(moved)
+    assert out["native"][0, 0] > 0.01, "the weld pulls the box towards the new mocap pose"
+    if pin:
+        np.testing.assert_allclose(out["native"][:, 2], 0.45, atol=1e-6)
+    np.testing.assert_allclose(out["jax"], out["native"], atol=1e-4)
