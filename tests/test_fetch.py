@@ -246,8 +246,11 @@ def test_native_agrees_with_mjx_jax_on_reach(envs):
     actions = jax.random.uniform(jax.random.PRNGKey(3), (10, 4, 4), minval=-1.0, maxval=1.0)
     out = {}
     for name, env in (("native", native_env), ("jax", jax_env)):
-        start = jax.vmap(env.reset)(keys)
-        roll = jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a),) * 2, start, actions)[1]
-        out[name] = np.asarray(roll.obs["observation"])
+
+        def run(keys, actions, env=env):
+            start = jax.vmap(env.reset)(keys)
+            return jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a),) * 2, start, actions)[1].obs["observation"]
+
+        out[name] = np.asarray(jax.jit(run)(keys, actions))
     diff = np.abs(out["native"] - out["jax"]).max(axis=(1, 2))
     assert diff[0] < 2e-3 and diff.max() < 1e-2, diff

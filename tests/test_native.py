@@ -287,15 +287,16 @@ def test_mocap_moves_and_pinned_joints_agree_on_every_backend(pin):
     (its position stage is recomputed), and pinned joints match on both backends."""
     model = mujoco.MjModel.from_xml_string(_MOCAP_XML)
     out = {}
+    kw = {"pin_qpos": (jnp.array([2]), jnp.array([0.45]))} if pin else {}
     for impl in ("native", "jax"):
         phys = physics.load(model, n_substeps=10, impl=impl, fields=("xpos",))
-        data = physics.reset_data(phys, jnp.asarray(model.qpos0), mocap_pos=jnp.array([[0.0, 0.0, 0.5]]))
-        moved = []
-        for target in ([0.05, 0.0, 0.5], [0.05, 0.05, 0.45]):
-            kw = {"pin_qpos": (jnp.array([2]), jnp.array([0.45]))} if pin else {}
-            data = physics.step(phys, data, jnp.zeros(0), mocap_pos=jnp.array([target]), **kw)
-            moved.append(np.asarray(data.xpos[2]))
-        out[impl] = np.stack(moved)
+
+        def run(targets, phys=phys):
+            data = physics.reset_data(phys, jnp.asarray(model.qpos0), mocap_pos=jnp.array([[0.0, 0.0, 0.5]]))
+            step = lambda d, t: (physics.step(phys, d, jnp.zeros(0), mocap_pos=t[None], **kw),) * 2  # noqa: E731
+            return jax.lax.scan(step, data, targets)[1].xpos[:, 2]
+
+        out[impl] = np.asarray(jax.jit(run)(jnp.array([[0.05, 0.0, 0.5], [0.05, 0.05, 0.45]])))
     assert out["native"][0, 0] > 0.01, "the weld pulls the box towards the new mocap pose"
     if pin:
         np.testing.assert_allclose(out["native"][:, 2], 0.45, atol=1e-6)
