@@ -53,12 +53,16 @@ Deviations from the reference model (all for MJX; the same model on every backen
     backends; beyond the table's edge the plane still holds the fingers up: no task goes
     there); the floor meets only the object.
   * Mesh margins are 0 (MJX-JAX rejects them; the meshes do not collide anyway); the
-    boxes keep the reference's 0.001.
+    boxes keep the reference's 0.001, except the fingers in Slide (0: MJX-JAX has no
+    margin for box-mesh pairs, and the puck is a mesh).
   * Static bodies are fused into the world (``compiler.fusestatic``): 33 -> 17 bodies,
     which makes MJX's level-by-level kinematics 2x cheaper to compile and 6x to run.
-  * Slide's puck (a cylinder, which MJX-JAX cannot collide with a box) is a convex
-    24-sided prism mesh of the same radius (0.025), half-height (0.02), mass (2) and
-    friction (0.1, 0.005, 0.0001).
+  * Slide's puck keeps the reference's cylinder (radius 0.025, half-height 0.02, mass 2,
+    friction 0.1/0.005/0.0001), which rests on the table-top plane; MJX-JAX cannot
+    collide a cylinder with the finger boxes, so the fingers hit a massless convex
+    24-sided prism of the same size on the puck's body (``_add_puck_striker``). A puck
+    struck past the table's edge slides on instead of falling (the episode fails either
+    way unless it comes back to the goal).
   * Solver: Newton with ``solver_iterations``/``ls_iterations`` (defaults below, chosen by
     ``benchmarks/fetch_solver.py`` and the stability test; the reference runs 100/50).
   * PickAndPlace (gripper not blocked): the reference reads poses and velocities after
@@ -86,13 +90,19 @@ ROT_INCREMENT = (1.0, 0.0, 1.0, 0.0)
 OBJECT_MIN_DIST = 0.1  # object start resampled while closer than this to the gripper (xy)
 PUCK_SIDES = 24
 _EPS4 = float(np.finfo(np.float64).eps * 4.0)
-# collision groups (contype = conaffinity): fingers touch the object and the table-top
-# plane; the object touches the fingers, the table box and the floor
-_OBJECT_BIT, _TABLE_BIT, _TOP_BIT = 1, 2, 4
-_FINGERS = _OBJECT_BIT | _TOP_BIT
-_OBJECT = _OBJECT_BIT | _TABLE_BIT
-_TABLE = _TABLE_BIT
-_TABLE_TOP = _TOP_BIT
+# collision bits: a pair collides when one's contype meets the other's conaffinity.
+# Fingers hit the object and the table-top plane; the object hits the fingers, the
+# table box and the floor; Slide's puck rests on the plane through its cylinder and is
+# struck through its prism (see build_spec)
+_OBJ, _TABLE, _TOP, _BASE = 1, 2, 4, 8
+_GROUPS = {  # name: (contype, conaffinity)
+    "fingers": (_TOP, _OBJ),
+    "object": (_OBJ | _TABLE, 0),
+    "table": (0, _TABLE),
+    "table_top": (0, _TOP | _BASE),
+    "puck_base": (_BASE, 0),
+    "puck_strike": (_OBJ, 0),
+}
 # derived fields the env reads (native backend copies just these)
 FIELDS = ("xpos", "xquat", "site_xpos", "site_xmat", "cvel", "subtree_com")
 
@@ -173,6 +183,24 @@ def _prism_vertices(radius: float, half_height: float, sides: int) -> np.ndarray
     return np.concatenate([top, top * np.array([1.0, 1.0, -1.0])]).ravel()
 
 
+def _add_puck_striker(spec: mujoco.MjSpec) -> None:
+    """Slide's puck: MJX-JAX collides a cylinder with planes but not with boxes (the
+    fingers), and a convex mesh with boxes, but its mesh-on-plane and mesh-on-box contacts
+    made a resting prism rock and jump (0.3 m and 3 rad from native within 10 steps). So
+    the reference's cylinder rests on the table-top plane and carries the mass, and a
+    massless 24-sided prism of the same size, on the same body, is what the fingers hit."""
+    puck = spec.geom("object0")
+    radius, half_height = float(puck.size[0]), float(puck.size[1])
+    spec.add_mesh(name="puck", uservert=_prism_vertices(radius, half_height, PUCK_SIDES))
+    strike = puck.parent.add_geom(
+        name="object0_strike", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="puck", mass=0.0,
+        friction=puck.friction, condim=puck.condim, rgba=[0, 0, 0, 0],
+    )
+    strike.contype, strike.conaffinity = _GROUPS["puck_strike"]
+    for side in "rl":  # MJX-JAX has no margin for box-mesh pairs
+        spec.geom(f"robot0:{side}_gripper_finger_link").margin = 0.0
+
+
 def build_spec(task: FetchTaskSpec, config: FetchConfig) -> mujoco.MjSpec:
     """The reference MJCF edited for MJX (module docstring: deviations)."""
     spec = mujoco.MjSpec.from_file(str(assets_dir() / task.xml))
@@ -185,32 +213,29 @@ def build_spec(task: FetchTaskSpec, config: FetchConfig) -> mujoco.MjSpec:
         if geom.type == mujoco.mjtGeom.mjGEOM_MESH:
             geom.margin = 0.0
     table = next(g for g in spec.geoms if g.parent.name == "table0")  # unnamed in push/pick_and_place
-    for geom, group in [
-        (spec.geom("robot0:r_gripper_finger_link"), _FINGERS),
-        (spec.geom("robot0:l_gripper_finger_link"), _FINGERS),
-        (spec.geom("object0"), _OBJECT),
-        (table, _TABLE),
-        (spec.geom("floor0"), _TABLE),
-    ]:
-        if geom is not None:  # Reach has no object
-            geom.contype = geom.conaffinity = group
+    groups = [
+        (spec.geom("robot0:r_gripper_finger_link"), "fingers"),
+        (spec.geom("robot0:l_gripper_finger_link"), "fingers"),
+        (table, "table"),
+        (spec.geom("floor0"), "table"),
+    ]
+    if task.has_object:
+        groups.append((spec.geom("object0"), "puck_base" if task.xml == "slide.xml" else "object"))
+    for geom, group in groups:
+        geom.contype, geom.conaffinity = _GROUPS[group]
     # the fingers meet the table top as a plane: MJX's box-box contact puts the point on a
     # face instead of mid-penetration as MuJoCo does, and with the fingers pressed onto the
     # table (the reference's start pose) that alone moved the grip ~2 cm between backends
     # within one step (plane-box contacts agree)
     top = np.asarray(table.pos) if table.parent.name == "world" else np.asarray(table.parent.pos) + np.asarray(table.pos)
-    spec.worldbody.add_geom(
+    plane = spec.worldbody.add_geom(
         name="table0_top", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[table.size[0], table.size[1], 1.0],
-        pos=[top[0], top[1], top[2] + table.size[2]], contype=_TABLE_TOP, conaffinity=_TABLE_TOP,
-        rgba=[0, 0, 0, 0], friction=table.friction, condim=table.condim,
+        pos=[top[0], top[1], top[2] + table.size[2]], rgba=[0, 0, 0, 0], friction=table.friction, condim=table.condim,
     )
-    spec.compiler.fusestatic = True  # jointless bodies (cameras, table, ...) deepen MJX's kinematic tree
+    plane.contype, plane.conaffinity = _GROUPS["table_top"]
     if task.xml == "slide.xml":
-        puck = spec.geom("object0")
-        radius, half_height = float(puck.size[0]), float(puck.size[1])
-        spec.add_mesh(name="puck", uservert=_prism_vertices(radius, half_height, PUCK_SIDES))
-        puck.type = mujoco.mjtGeom.mjGEOM_MESH
-        puck.meshname = "puck"
+        _add_puck_striker(spec)
+    spec.compiler.fusestatic = True  # jointless bodies (cameras, table, ...) deepen MJX's kinematic tree
     spec.option.iterations = config.solver_iterations
     spec.option.ls_iterations = config.ls_iterations
     return spec
