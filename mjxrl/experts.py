@@ -15,7 +15,7 @@ task                success  floor
 FetchReach          1.000    0.99
 FetchPush           0.920    0.90
 FetchPickAndPlace   0.977    0.90
-FetchSlide          0.370    0.30
+FetchSlide          0.416    0.30
 ==================  =======  =====
 
 Failure modes: Push loses the object when a push starts off-centre and the object
