@@ -231,21 +231,19 @@ def step(
     pin = (lambda q: q) if pin_qpos is None else (lambda q: q.at[pin_qpos[0]].set(pin_qpos[1]))
     if phys.impl == "native":
         data = phys.sim.run("step", data.state, inputs, params or {})
-        if pin_qpos is not None:
-            data = phys.sim.run("forward", data.state, {"qpos": pin(data.qpos)}, params or {})
-        return data
+        return data if pin_qpos is None else set_state(phys, data, params, qpos=pin(data.qpos))
     m = _model(phys, params)
     for name in ("qfrc_applied", "xfrc_applied"):  # per-step inputs on every backend
         inputs.setdefault(name, jnp.zeros_like(getattr(data, name)))
     data = _mjx_inputs(data, inputs)
+    if phys.impl == "warp":  # mjx.step runs the whole forward pass itself
+        for _ in range(phys.n_substeps):
+            data = mjx.step(m, data)
+        return mjx.forward(m, data.replace(qpos=pin(data.qpos)))
     if "mocap_pos" in inputs or "mocap_quat" in inputs:
         # mocap poses feed the position stage (weld residuals, poses): the stages carried
         # over from the last step describe the old poses, so recompute them (mj_step does)
         data = _position_velocity(m, data)
-    if phys.impl == "warp":
-        for _ in range(phys.n_substeps):
-            data = mjx.step(m, data)
-        return mjx.forward(m, data.replace(qpos=pin(data.qpos)))
 
     def substep(d, i):
         d = _acceleration_integrate(phys, m, d)
