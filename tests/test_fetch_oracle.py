@@ -1,6 +1,7 @@
 """Parity of our Fetch tasks with gymnasium-robotics' Fetch v4 (the reference oracle).
 
-The reference runs in its own Python (``tests/oracle_fetch.py``, protocol there) with
+The reference runs in its own Python (``tests/oracle_robotics.py``, protocol there; client
+``tests/oracle_client.py``) with
 ``mujoco==3.3.7`` and ``gymnasium-robotics==1.4.2``, while we run mujoco 4.x: the
 oracle venv is ``$MJXRL_ORACLE_PYTHON`` if set, else ``~/.cache/mjxrl/oracle-venv``,
 created on first use (network needed once). ``MJXRL_SKIP_ORACLE=1`` skips the file.
@@ -24,14 +25,7 @@ Run ``pytest -s`` to see the measured numbers.
 
 from __future__ import annotations
 
-import io
 import os
-import pathlib
-import shutil
-import struct
-import subprocess
-import sys
-import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -42,138 +36,11 @@ import mjxrl
 from mjxrl import core, experts
 
 TASKS = ("FetchReach", "FetchPush", "FetchPickAndPlace", "FetchSlide")
-ORACLE_SCRIPT = pathlib.Path(__file__).with_name("oracle_fetch.py")
-ORACLE_PINS = ("mujoco==3.3.7", "gymnasium-robotics==1.4.2")
-CACHED_VENV = pathlib.Path.home() / ".cache" / "mjxrl" / "oracle-venv"
 
 if os.environ.get("MJXRL_SKIP_ORACLE") == "1":
     pytest.skip("MJXRL_SKIP_ORACLE=1: Fetch reference-oracle parity skipped", allow_module_level=True)
 
-
-# -- the oracle process -----------------------------------------------------------------
-
-
-def _venv_python(venv: pathlib.Path) -> pathlib.Path:
-    return venv / ("Scripts/python.exe" if os.name == "nt" else "bin/python")
-
-
-def _create_venv(venv: pathlib.Path) -> None:
-    """Build the oracle venv in a sibling temp folder and move it into place (atomic,
-    so an interrupted build never leaves a half venv at ``venv``)."""
-    venv.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix="oracle-venv-", dir=venv.parent))
-    try:
-        subprocess.run([sys.executable, "-m", "venv", str(tmp)], check=True, capture_output=True, text=True)
-        # the venv's python lives under tmp; venv scripts hard-code their path, so the
-        # pip console script is avoided: `python -m pip` works after the move too
-        subprocess.run([str(_venv_python(tmp)), "-m", "pip", "install", "-q", *ORACLE_PINS],
-                       check=True, capture_output=True, text=True)
-        tmp.rename(venv)
-    except subprocess.CalledProcessError as e:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise RuntimeError(f"{' '.join(map(str, e.cmd))} failed (rc {e.returncode}):\n{e.stdout}\n{e.stderr}") from e
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
-def _send(proc, arrays: dict) -> None:
-    buf = io.BytesIO()
-    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
-    data = buf.getvalue()
-    proc.stdin.write(struct.pack("<Q", len(data)) + data)
-    proc.stdin.flush()
-
-
-def _receive(proc) -> dict:
-    header = proc.stdout.read(8)
-    if len(header) < 8:
-        raise RuntimeError("the oracle process exited")
-    (n,) = struct.unpack("<Q", header)
-    with np.load(io.BytesIO(proc.stdout.read(n)), allow_pickle=False) as z:
-        out = {k: z[k] for k in z.files}
-    if "error" in out:
-        raise RuntimeError(f"oracle error:\n{out['error']}")
-    return out
-
-
-class Oracle:
-    """Client of ``oracle_fetch.py`` (one process, one set of envs at a time)."""
-
-    def __init__(self, python: str):
-        self._stderr = tempfile.TemporaryFile()
-        env = dict(os.environ, MUJOCO_GL="disable", OMP_NUM_THREADS="1")
-        env.pop("PYTHONPATH", None)
-        self.proc = subprocess.Popen([python, str(ORACLE_SCRIPT)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     stderr=self._stderr, env=env)
-
-    def call(self, cmd: str, **arrays) -> dict:
-        try:
-            _send(self.proc, {"cmd": np.array(cmd), **arrays})
-            return _receive(self.proc)
-        except (BrokenPipeError, RuntimeError) as e:
-            self._stderr.seek(0)
-            raise RuntimeError(f"{e}\noracle stderr:\n{self._stderr.read().decode(errors='replace')[-4000:]}") from e
-
-    def reset(self, env_id: str, num_envs: int, seed: int) -> dict:
-        return self.call("reset", env_id=np.array(env_id), num_envs=np.array(num_envs), seed=np.array(seed))
-
-    def sample(self, env_id: str, num: int, seed: int) -> dict:
-        return self.call("sample", env_id=np.array(env_id), num_envs=np.array(num), seed=np.array(seed))
-
-    def step(self, action: np.ndarray) -> dict:
-        return self.call("step", action=np.asarray(action, np.float64))
-
-    def replay(self, actions: np.ndarray) -> dict:
-        return self.call("replay", actions=np.asarray(actions, np.float64))
-
-    def close(self) -> None:
-        try:
-            self.call("close")
-        except Exception:
-            pass
-        self.proc.wait(timeout=10)
-        self._stderr.close()
-
-
-@pytest.fixture(scope="session")
-def oracle_python() -> str:
-    """The oracle venv's python: ``$MJXRL_ORACLE_PYTHON``, else the cached venv (made
-    on first use). Fails, never skips, when it cannot be had."""
-    python = os.environ.get("MJXRL_ORACLE_PYTHON")
-    if python:
-        source = "MJXRL_ORACLE_PYTHON"
-    else:
-        source = str(CACHED_VENV)
-        if not _venv_python(CACHED_VENV).exists():
-            try:
-                _create_venv(CACHED_VENV)
-            except Exception as e:  # noqa: BLE001
-                pytest.fail(
-                    f"could not create the Fetch reference-oracle venv at {CACHED_VENV} "
-                    f"(python -m venv + pip install {' '.join(ORACLE_PINS)}): {e}\n"
-                    "Point MJXRL_ORACLE_PYTHON at a python with those packages, or set MJXRL_SKIP_ORACLE=1 to skip.",
-                    pytrace=False,
-                )
-        python = str(_venv_python(CACHED_VENV))
-    check = subprocess.run([python, str(ORACLE_SCRIPT), "--selftest"], capture_output=True, timeout=300)
-    if check.returncode != 0:
-        pytest.fail(f"the oracle python from {source} ({python}) does not run the Fetch v4 reference:\n"
-                    f"{check.stderr.decode(errors='replace')[-3000:]}", pytrace=False)
-    (n,) = struct.unpack("<Q", check.stdout[:8])
-    with np.load(io.BytesIO(check.stdout[8 : 8 + n])) as z:
-        versions = {k: str(z[k]) for k in z.files}
-    if versions["gymnasium_robotics"] != "1.4.2":
-        pytest.fail(f"oracle at {python} has gymnasium-robotics {versions['gymnasium_robotics']}, need 1.4.2 (Fetch v4 as "
-                    "envs/fetch.py was written against)", pytrace=False)
-    return python
-
-
-@pytest.fixture(scope="session")
-def oracle(oracle_python):
-    o = Oracle(oracle_python)
-    yield o
-    o.close()
+from oracle_client import Oracle, oracle, oracle_python  # noqa: E402,F401  (fixtures)
 
 
 @pytest.fixture(scope="module")

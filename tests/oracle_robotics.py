@@ -1,6 +1,7 @@
-"""Reference oracle for the Fetch parity test (``tests/test_fetch_oracle.py``).
+"""Reference oracle for the gymnasium-robotics parity tests (``tests/test_fetch_oracle.py``,
+``tests/test_hand_oracle.py``; client in ``tests/oracle_client.py``).
 
-Runs gymnasium-robotics' Fetch v4 envs (the reference implementation) in a separate
+Runs gymnasium-robotics' Fetch v4 and HandReach v3 envs (the reference implementation) in a separate
 Python that has ``mujoco`` and ``gymnasium-robotics`` but not mjxrl or JAX, so the
 reference keeps its own MuJoCo version. Standalone: imports only numpy, gymnasium,
 gymnasium_robotics and mujoco.
@@ -9,27 +10,29 @@ Protocol (stdin/stdout, binary): every message, both ways, is an 8-byte little-e
 length followed by that many bytes of an ``.npz`` archive (``np.savez``; strings are
 0-d unicode arrays, nothing is pickled). Requests carry ``cmd``:
 
-* ``reset``: ``env_id`` (e.g. ``FetchPush-v4``), ``num_envs`` K, ``seed`` base. Takes
+* ``reset``: ``env_id`` (e.g. ``FetchPush-v4``, ``HandReach-v3``), ``num_envs`` K, ``seed`` base. Takes
   K envs (the set later ``step``s advance; made on first use and kept for reuse, which
   is exact: a reset with a seed does not depend on the env's past) and resets env i
   with seed ``base + i``. Reply, stacked over envs: ``qpos`` (K, nq), ``qvel`` (K, nv)
   (``data.qpos``/``data.qvel``, the reference's full state, base slides included),
-  ``goal``, ``initial_gripper_xpos``, ``height_offset`` (0 without an object),
-  ``observation``, ``achieved_goal``, ``desired_goal``, ``time``; and the model's
-  ``joint_names``, ``jnt_qposadr``, ``jnt_dofadr``.
+  ``goal``, ``observation``, ``achieved_goal``, ``desired_goal``, ``time``, the task's
+  sampling anchors (Fetch: ``initial_gripper_xpos``, ``height_offset``, 0 without an
+  object; HandReach: ``initial_goal``, ``palm_xpos``); and the model's ``joint_names``,
+  ``jnt_qposadr``, ``jnt_dofadr``.
 * ``sample``: as ``reset`` but on one spare env reset K times (fast for start-state
   statistics); leaves the set of ``reset`` untouched.
-* ``step``: ``action`` (K, 4). Steps every env once (the unwrapped env: no time limit,
-  so any number of steps works). Reply: ``observation``, ``achieved_goal``,
-  ``desired_goal``, ``reward``, ``is_success`` (float), ``qpos``, ``qvel``.
-* ``replay``: ``actions`` (K, T, 4). T steps of ``step`` in one round trip; reply as
+* ``step``: ``action`` (K, action size). Steps every env once (the unwrapped env: no
+  time limit, so any number of steps works). Reply: ``observation``, ``achieved_goal``,
+  ``desired_goal``, ``reward``, ``is_success`` (float), ``qpos``, ``qvel``, ``ncon``
+  (contacts after the step).
+* ``replay``: ``actions`` (K, T, action size). T steps of ``step`` in one round trip; reply as
   ``step`` with a time axis after the env axis (K, T, ...).
 * ``close``: reply ``ok`` and exit. End of input also exits.
 
 Errors are replied as ``{"error": message}`` and the loop continues.
 
-Usage: ``python tests/oracle_fetch.py`` (then speak the protocol), or
-``python tests/oracle_fetch.py --selftest`` to check the installation.
+Usage: ``python tests/oracle_robotics.py`` (then speak the protocol), or
+``python tests/oracle_robotics.py --selftest`` to check the installation.
 """
 
 from __future__ import annotations
@@ -84,21 +87,24 @@ class Oracle:
         return pool[:count]
 
     @staticmethod
-    def _reset_one(env, seed: int, out: dict) -> None:
+    def _anchors(env) -> dict:
+        """The task's goal-sampling anchors (Fetch or HandReach)."""
+        if hasattr(env, "initial_gripper_xpos"):
+            return {"initial_gripper_xpos": np.asarray(env.initial_gripper_xpos, np.float64).copy(),
+                    "height_offset": float(env.height_offset) if env.has_object else 0.0}
+        return {"initial_goal": np.asarray(env.initial_goal, np.float64).copy(),
+                "palm_xpos": np.asarray(env.palm_xpos, np.float64).copy()}
+
+    def _reset_one(self, env, seed: int, out: dict) -> None:
         obs, _ = env.reset(seed=seed)
-        out["qpos"].append(env.data.qpos.copy())
-        out["qvel"].append(env.data.qvel.copy())
-        out["goal"].append(np.asarray(env.goal, np.float64).copy())
-        out["initial_gripper_xpos"].append(np.asarray(env.initial_gripper_xpos, np.float64).copy())
-        out["height_offset"].append(float(env.height_offset) if env.has_object else 0.0)
-        out["time"].append(float(env.data.time))
-        for k in ("observation", "achieved_goal", "desired_goal"):
-            out[k].append(obs[k])
+        fields = {"qpos": env.data.qpos.copy(), "qvel": env.data.qvel.copy(),
+                  "goal": np.asarray(env.goal, np.float64).copy(), "time": float(env.data.time),
+                  **self._anchors(env), **{k: obs[k] for k in ("observation", "achieved_goal", "desired_goal")}}
+        for k, v in fields.items():
+            out.setdefault(k, []).append(v)
 
     def reset(self, env_id: str, num_envs: int, seed: int, sample: bool = False) -> dict:
-        out: dict[str, list] = {k: [] for k in (
-            "qpos", "qvel", "goal", "initial_gripper_xpos", "height_offset", "time",
-            "observation", "achieved_goal", "desired_goal")}
+        out: dict[str, list] = {}
         if sample:
             (env,) = self._make(env_id, 1, "sample")
             for i in range(num_envs):
@@ -116,10 +122,11 @@ class Oracle:
 
     def step(self, action: np.ndarray) -> dict:
         action = np.asarray(action, np.float64)
-        if action.shape != (len(self.envs), 4):
-            raise ValueError(f"action shape {action.shape}, expected ({len(self.envs)}, 4)")
+        size = self.envs[0].action_space.shape[0] if self.envs else 0
+        if action.shape != (len(self.envs), size):
+            raise ValueError(f"action shape {action.shape}, expected ({len(self.envs)}, {size})")
         out: dict[str, list] = {k: [] for k in (
-            "observation", "achieved_goal", "desired_goal", "reward", "is_success", "qpos", "qvel")}
+            "observation", "achieved_goal", "desired_goal", "reward", "is_success", "qpos", "qvel", "ncon")}
         for env, a in zip(self.envs, action):
             obs, reward, _, _, info = env.step(a)
             for k in ("observation", "achieved_goal", "desired_goal"):
@@ -128,6 +135,7 @@ class Oracle:
             out["is_success"].append(float(info["is_success"]))
             out["qpos"].append(env.data.qpos.copy())
             out["qvel"].append(env.data.qvel.copy())
+            out["ncon"].append(int(env.data.ncon))
         return {k: np.stack([np.asarray(v) for v in vals]) for k, vals in out.items()}
 
     def replay(self, actions: np.ndarray) -> dict:
@@ -168,6 +176,8 @@ def selftest() -> None:
     oracle = Oracle()
     r = oracle.reset("FetchPush-v4", 2, 0)
     s = oracle.step(np.zeros((2, 4)))
+    oracle.reset("HandReach-v3", 1, 0)
+    oracle.step(np.zeros((1, 20)))
     print(f"mujoco {mujoco.__version__}, gymnasium-robotics {gymnasium_robotics.__version__}: "
           f"qpos {r['qpos'].shape}, observation {s['observation'].shape}", file=sys.stderr)
     write_message(_PROTO_OUT, {"mujoco": np.array(mujoco.__version__),
