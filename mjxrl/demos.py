@@ -81,7 +81,7 @@ def collect(
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    policy = experts.get(env_id)
+    policy = experts.get(env_id, env)
     batch = min(batch, max(4 * episodes, 64))  # filters can keep few of a round
     run = jax.jit(lambda k: experts.rollout(env, policy, k, batch))
     parts, total, n_success, n_trivial, kept = [], 0, 0, 0, 0

@@ -270,7 +270,10 @@ def hand_reach(env) -> Policy:
     the host (Levenberg-Marquardt on whole-episode rollouts of the env's own model, so
     gravity, the coupling tendons, joint limits and finger contacts are accounted for),
     with their derivative with respect to the meeting point; a sampled goal's meeting
-    point noise is then a linear correction. Works with absolute and relative control.
+    point noise is then a linear correction. Under ``relative_control`` it asks for the
+    same targets, but the reference's relative mapping (centre = J1 + J0 for the coupled
+    actuators, reach +-half the range) cannot hold a distal joint curled past half its
+    range, which the meeting poses need: success 0.10 there, vs 0.91 absolute.
 
     Limits: the ring finger cannot reach the thumb's meeting point within its joint
     limits (8 mm short at the noise-free goal: about 0.6 of its goals succeed, the other

@@ -40,7 +40,7 @@ TASKS = ("FetchReach", "FetchPush", "FetchPickAndPlace", "FetchSlide")
 if os.environ.get("MJXRL_SKIP_ORACLE") == "1":
     pytest.skip("MJXRL_SKIP_ORACLE=1: Fetch reference-oracle parity skipped", allow_module_level=True)
 
-from oracle_client import Oracle, oracle, oracle_python  # noqa: E402,F401  (fixtures)
+from oracle_client import Oracle, compare_samples, oracle, oracle_python  # noqa: E402,F401  (fixtures)
 
 
 @pytest.fixture(scope="module")
@@ -224,36 +224,6 @@ def test_observation_tracking(task, oracle, fetch_envs):
 
 SAMPLE_N = 1000
 SAMPLE_SEED = 5000
-P_FALSE = 1e-6  # per compared statistic; the bounds below fail a correct env this rarely
-
-
-def mean_tol(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """5 standard errors of the difference of two sample means (P(false alarm) ~6e-7)."""
-    return 5.0 * np.sqrt(a.var(axis=0) / len(a) + b.var(axis=0) / len(b))
-
-
-def extreme_tol(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Bound on |min_a - min_b| (and max): for n uniform draws over a range of width w
-    the sample minimum lies within w ln(1/p) / n of the true one with probability 1 - p
-    (P(gap > t) = (1 - t/w)^n). Rejection sampling only raises the density at the
-    edges, so this stays conservative for the object placement."""
-    w = np.maximum(a.max(axis=0) - a.min(axis=0), b.max(axis=0) - b.min(axis=0))
-    n = min(len(a), len(b))
-    return w * np.log(1.0 / P_FALSE) / n
-
-
-def compare_samples(name: str, ours: np.ndarray, ref: np.ndarray, failures: list) -> None:
-    ours, ref = np.atleast_2d(ours.T).T, np.atleast_2d(ref.T).T
-    mt, et = mean_tol(ours, ref), extreme_tol(ours, ref)
-    stats = {"mean": (ours.mean(0), ref.mean(0), mt), "min": (ours.min(0), ref.min(0), et),
-             "max": (ours.max(0), ref.max(0), et)}
-    for stat, (a, b, t) in stats.items():
-        print(f"  {name:14s} {stat:4s} ours {np.array2string(a, precision=4)} ref {np.array2string(b, precision=4)} "
-              f"tol {np.array2string(t, precision=4)}")
-        if not np.all(np.abs(a - b) <= t):
-            failures.append(f"{name} {stat}: ours {a} ref {ref} (tol {t})")
-
-
 @pytest.mark.parametrize("task", TASKS)
 def test_start_distribution(task, oracle, fetch_envs):
     env = fetch_envs[task]
