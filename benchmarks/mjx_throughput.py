@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True)
-    p.add_argument("--env-ids", default="FetchReach,FetchPush,FetchPickAndPlace,FetchSlide")
+    p.add_argument("--env-ids", default="HandReach,FetchReach,FetchPush,FetchPickAndPlace,FetchSlide")
     p.add_argument("--envs", default="4096,16384,256")
     p.add_argument("--steps", type=int, default=20, help="timed control steps per run")
     p.add_argument("--no-reference", action="store_true", help="skip the native CPU reference")

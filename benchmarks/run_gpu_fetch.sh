@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Fetch on the GPU machine: MJX-JAX raw-step rows with the native CPU reference, one device call:
+# Fetch and HandReach on the GPU machine: MJX-JAX raw-step rows with the native CPU reference, one device call:
 #   bash benchmarks/prepare_gpu_carry.sh, then run with carry [".whl", ".whl_extra"] and
 #   command: bash benchmarks/run_gpu_fetch.sh [args for mjx_throughput]
 set -euo pipefail

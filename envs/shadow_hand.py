@@ -33,18 +33,24 @@ reward                     sparse ``-(d > 0.01)`` or dense ``-d``, ``d`` = norm 
 episode                    50 steps, truncated only
 =========================  ==================================================================
 
+Expert (``mjxrl.experts.hand_reach``): success 0.910 over 1000 episodes (native, seed 0;
+``benchmarks/results/cpu_expert_success_hand.json``); 0.593 with ``finger_contacts=True``.
+Parity with the reference: ``tests/test_hand_oracle.py``; native vs MJX-JAX: joints
+5.5e-6 rad after one step, 2.8e-5 after ten (``tests/test_shadow_hand.py``).
+
 Deviations from the reference model (the same model on every backend):
-  * Contacts: every geom has ``contype = conaffinity = 0`` and margin 0, so nothing
-    collides through the generic broad phase (the hand against the floor, the forearm's
-    convex mesh, ...); meshes are visual only. The reference's 19 explicit contact pairs
-    between finger and thumb capsules (and the palm box against the thumb; condim 1,
-    margin 0) are kept by default (``finger_contacts=True``): the reference makes
-    contact in HandReach (1.1 contacts per step under random actions, when the fingers
-    close on each other or the thumb meets a finger), and dropping them moved the
-    joints by 0.19 rad (median over envs of the max over 20 random-action steps) from the
-    reference, while with them our model steps bit-identically to the reference XML (in
-    MuJoCo 4.0.1 and 3.3.7 alike, 1e-15). ``finger_contacts=False`` deletes the pairs too
-    (no contacts at all: 16 s instead of 24 s to compile on a 2-core CPU, ~20% faster).
+  * No contacts (default): every geom has ``contype = conaffinity = 0`` and margin 0 and
+    the reference's 19 explicit contact pairs (finger and thumb capsules, the palm box
+    against the thumb; condim 1) are deleted; meshes are visual only. Measured cost: the
+    reference *does* make contact in HandReach (1.1 contacts per step under random
+    actions, when fingers close on each other or the thumb meets a finger), so from the
+    same states and actions our joints depart from the reference's by 0.16 rad (median
+    over envs of the max over 20 random-action steps), fingertips by 1.6 cm.
+    ``finger_contacts=True`` keeps the 19 pairs (still nothing else collides): then our
+    model steps bit-identically to the reference XML in MuJoCo 4.0.1 (and 4.0.1 matches
+    3.3.7 to 1e-15), joints within 3e-5 rad of the oracle (median); it compiles in 24 s
+    instead of 16 s on a 2-core CPU and steps ~20% slower. The expert reaches 0.91
+    without contacts, 0.59 with them (``mjxrl.experts.hand_reach``).
   * Sensors are deleted (the 24 joint-position sensors duplicate qpos; the 5 touch
     sensors need contacts). Observations never read them.
   * Static bodies are fused into the world (``compiler.fusestatic``): the forearm mount

@@ -106,9 +106,9 @@ def _demos_parser(sub) -> None:
         description="Run ENV_ID's scripted expert vectorised until --episodes successful episodes are kept; "
         "each stores its start state, observations, actions, rewards and success.",
     )
-    c.add_argument("env_id", help="env with a scripted expert (FetchReach, FetchPush, FetchPickAndPlace, FetchSlide)")
+    c.add_argument("env_id", help="env with a scripted expert (FetchReach, FetchPush, FetchPickAndPlace, FetchSlide, HandReach)")
     c.add_argument("--episodes", type=int, default=1000, help="episodes to keep")
-    c.add_argument("--filter-trivial", action="store_true", help="drop episodes whose goal starts near the achieved goal (paper's filter)")
+    c.add_argument("--filter-trivial", action="store_true", help="drop episodes whose goal starts near the achieved goal (paper's filter; Fetch only)")
     c.add_argument("--out", default=None, help="output .npz (default: demos/ENV_ID.npz)")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--batch", type=int, default=1000, help="episodes run in parallel per round")

@@ -36,7 +36,7 @@ class Demos:
     """A set of episodes of one env, as host arrays (episode axis first)."""
 
     env_id: str
-    start: dict[str, np.ndarray]  # qpos (N, nq), qvel (N, nv), goal (N, 3)
+    start: dict[str, np.ndarray]  # qpos (N, nq), qvel (N, nv), goal (N, goal size)
     obs: dict[str, np.ndarray]  # each (N, T + 1, ...)
     actions: np.ndarray  # (N, T, action_size)
     rewards: np.ndarray  # (N, T)

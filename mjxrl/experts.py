@@ -1,9 +1,12 @@
 """Scripted experts: jittable policies of the observation, ``policy(obs, key) -> action``.
 
-They read only the observation dict (``observation``, ``desired_goal``), so the same
-function drives our envs and the gymnasium-robotics reference (parity tests). Each is
-stateless: the phase (approach, descend, grasp, carry, ...) is decided from the
-geometry every step, so an expert recovers when a phase goes wrong.
+They read only the observation dict (``observation``, ``achieved_goal``,
+``desired_goal``), so the same function drives our envs and the gymnasium-robotics
+reference (parity tests). Each is stateless: the phase (approach, descend, grasp, carry,
+...) is decided from the geometry every step, so an expert recovers when a phase goes
+wrong. The HandReach expert holds actuator targets calibrated once per model on the host
+(``hand_reach``; cached under ``~/.cache/mjxrl``), so ``get("HandReach", env)`` takes
+the env it will drive.
 
 Measured success (native physics, 1000 episodes, seed 0; floors asserted in
 ``tests/test_fetch.py``; reproduce with ``python -m benchmarks.expert_success --episodes
@@ -16,7 +19,15 @@ FetchReach          1.000    0.99
 FetchPush           0.920    0.90
 FetchPickAndPlace   0.977    0.90
 FetchSlide          0.416    0.30
+HandReach           0.910    0.85 (200 episodes)
 ==================  =======  =====
+
+HandReach (``benchmarks/results/cpu_expert_success_hand.json``): per goal case over 1000
+episodes, fore/middle/little finger meeting the thumb 0.98/1.00/1.00, the ring finger
+0.60 (its joint limits end 8 mm short of the noise-free goal), "keep the initial tips"
+1.00. With ``finger_contacts=True`` (the reference's finger contact pairs): 0.593
+(``cpu_expert_success_hand_contacts.json``): the distal capsules stop the tips 12-14 mm
+apart where the goals put them 4-8 mm apart.
 
 Failure modes: Push loses the object when a push starts off-centre and the object
 turns away (the expert re-approaches, which can run out of steps); Slide strikes once

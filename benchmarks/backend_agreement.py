@@ -1,9 +1,11 @@
-"""Native vs MJX-JAX agreement on the Fetch tasks: max |obs difference| per step over a
-short horizon of random actions from the same starts (4 envs), with compile times.
+"""Native vs MJX-JAX agreement on the goal tasks (Fetch, HandReach): max |obs difference|
+per step over a short horizon of random actions from the same starts (4 envs), with
+compile times.
 
 Usage::
 
-    python -m benchmarks.fetch_agreement --out benchmarks/results/cpu_fetch_agreement.json
+    python -m benchmarks.backend_agreement --out benchmarks/results/cpu_fetch_agreement.json
+    python -m benchmarks.backend_agreement --env-ids HandReach --out benchmarks/results/cpu_hand_agreement.json
 """
 
 from __future__ import annotations
@@ -39,12 +41,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--envs", type=int, default=4)
     args = p.parse_args(argv)
-    base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.fetch_agreement"] + sys.argv[1:])}
+    base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.backend_agreement"] + sys.argv[1:])}
     keys = jax.random.split(jax.random.PRNGKey(0), args.envs)
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (args.steps, args.envs, 4), minval=-1.0, maxval=1.0)
     rows = []
     for env_id in args.env_ids.split(","):
-        native_obs, _ = observations(mjxrl.make(env_id, impl="native"), keys, actions)
+        native_env = mjxrl.make(env_id, impl="native")
+        shape = (args.steps, args.envs, native_env.action_size)
+        actions = jax.random.uniform(jax.random.PRNGKey(1), shape, minval=-1.0, maxval=1.0)
+        native_obs, _ = observations(native_env, keys, actions)
         jax_obs, compile_s = observations(mjxrl.make(env_id, impl="jax"), keys, actions)
         diff = np.abs(native_obs - jax_obs)
         per_step = diff.max(axis=(1, 2))

@@ -1,0 +1,86 @@
+"""Solver settings of a task, chosen by measurement: for each ``iterations/ls_iterations``
+pair, how far the trajectory departs from the first (reference) pair under the same
+random actions, whether it stays finite, and what a step costs.
+
+Each row: ``K`` envs x ``T`` steps of uniform random actions from the same resets on
+native MuJoCo (float64, so the deviation is the solver's, not float32's); deviation =
+median over envs of each env's max |qpos difference| over the run, and the overall max
+(contacts make single envs chaotic). Step rate: native at the same batch, and with
+``--mjx`` MJX-JAX on the default device (the accelerator path, where the solver's loop
+length is the cost: a vmapped while loop runs as long as its slowest env).
+
+Usage::
+
+    python -m benchmarks.solver_settings --env-id HandReach --out benchmarks/results/cpu_hand_solver.json
+    python -m benchmarks.solver_settings --env-id FetchPush --settings 100/50,10/10,5/5 --out ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+import mjxrl
+from benchmarks.train_throughput import _write, device_name, versions
+
+
+def trajectory(env, keys, actions) -> tuple[np.ndarray, float]:
+    """qpos per step (T, K, nq) of a jitted reset + scan, and the steady step rate."""
+
+    @jax.jit
+    def run(keys, actions):
+        start = jax.vmap(env.reset)(keys)
+        return jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a),) * 2, start, actions)[1].data.qpos
+
+    np.asarray(run(keys, actions))  # compile
+    t = time.perf_counter()
+    qpos = np.asarray(run(keys, actions))
+    return qpos, keys.shape[0] * actions.shape[0] / (time.perf_counter() - t)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Measure every setting, print a table, write JSON."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True)
+    p.add_argument("--env-id", default="HandReach")
+    p.add_argument("--settings", default="100/50,20/50,20/10,10/10,5/5,3/3,2/2",
+                   help="iterations/ls_iterations pairs; the first is the reference")
+    p.add_argument("--envs", type=int, default=32)
+    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--mjx", action="store_true", help="also time MJX-JAX on the default device")
+    args = p.parse_args(argv)
+    pairs = [tuple(int(x) for x in s.split("/")) for s in args.settings.split(",")]
+    base = {"device": device_name(), "versions": versions(), "env_id": args.env_id,
+            "command": " ".join(["python -m benchmarks.solver_settings"] + sys.argv[1:])}
+    keys = jax.random.split(jax.random.PRNGKey(0), args.envs)
+    size = mjxrl.make(args.env_id, impl="native").action_size
+    actions = jax.random.uniform(jax.random.PRNGKey(1), (args.steps, args.envs, size), minval=-1.0, maxval=1.0)
+    print(f"{args.env_id}: {args.envs} envs x {args.steps} random-action steps; reference {pairs[0][0]}/{pairs[0][1]}")
+    print(f"{'setting':>8} {'median dev':>11} {'max dev':>9} {'finite':>7} {'native/s':>10} {'mjx/s':>9}")
+    rows: list[dict[str, Any]] = []
+    reference = None
+    for it, ls in pairs:
+        env = mjxrl.make(args.env_id, impl="native", solver_iterations=it, ls_iterations=ls)
+        qpos, rate = trajectory(env, keys, actions)
+        reference = qpos if reference is None else reference
+        dev = np.abs(qpos - reference).max(axis=-1)  # (T, K)
+        row = dict(base, iterations=it, ls_iterations=ls, median_dev=float(np.median(dev.max(axis=0))),
+                   max_dev=float(dev.max()), finite=bool(np.isfinite(qpos).all()), native_steps_per_s=rate)
+        if args.mjx:
+            _, row["mjx_steps_per_s"] = trajectory(
+                mjxrl.make(args.env_id, impl="jax", solver_iterations=it, ls_iterations=ls), keys, actions)
+        rows.append(row)
+        mjx = f"{row['mjx_steps_per_s']:>9,.0f}" if args.mjx else f"{'-':>9}"
+        print(f"{it:>4}/{ls:<3} {row['median_dev']:>11.2e} {row['max_dev']:>9.2e} {str(row['finite']):>7} "
+              f"{rate:>10,.0f} {mjx}", flush=True)
+        _write(args.out, rows)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
