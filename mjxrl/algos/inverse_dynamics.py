@@ -1,0 +1,186 @@
+"""Recurrent inverse dynamics model I(x_t, x_{t+1} | h_t) as pure functions.
+
+Architecture (Hong et al. 2019, sec. 5.1.2): the pair (x_t, x_{t+1}), normalised by
+running statistics of the states seen in training, goes through 3 fully connected
+layers of 256 units with tanh, then an LSTM (forget-gate bias 1), then a linear action
+head. The LSTM carry runs along the episode: at step t it has seen the pairs of steps
+0..t-1, so h_t summarises the states before x_t (the paper's h_t = f(h_{t-1}, x_t)).
+
+Loss L_I = beta * ||a_t - a_hat_t||^2 per transition. Training (``update``): Adam on
+``batches`` uniform minibatches of transitions from an :class:`~mjxrl.buffers.EpisodeBuffer`;
+each sampled transition is predicted after running the LSTM over its episode's earlier
+steps (its recurrent context), so every stored transition is equally likely and sees
+exactly the history it would see when the model is used.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from brax.training.acme import running_statistics
+from flax import struct
+
+from mjxrl import buffers
+
+
+@dataclasses.dataclass(frozen=True)
+class InverseDynamicsConfig:
+    """Model and training settings (paper defaults)."""
+
+    hidden: tuple[int, ...] = (256, 256, 256)
+    lstm_size: int = 256
+    beta: float = 1.0  # loss scale; the paper's beta (value not given: 1)
+    learning_rate: float = 1e-3
+    batch_size: int = 64
+    max_grad_norm: float = 0.0  # 0: no clipping (the paper mentions none)
+    normalize_states: bool = True
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` on values that cannot work."""
+        if self.batch_size < 1 or self.lstm_size < 1 or not self.hidden:
+            raise ValueError("inverse dynamics: batch_size, lstm_size >= 1 and at least one hidden layer")
+        if self.beta <= 0 or self.learning_rate <= 0:
+            raise ValueError("inverse dynamics: beta and learning_rate must be > 0")
+
+
+class LSTMCell(nn.Module):
+    """A plain LSTM cell with forget-gate bias 1 (flax's cells have no forget bias)."""
+
+    size: int
+
+    @nn.compact
+    def __call__(self, carry, x):
+        c, h = carry
+        gates = nn.Dense(4 * self.size)(jnp.concatenate([x, h], axis=-1))
+        i, f, g, o = jnp.split(gates, 4, axis=-1)
+        c = jax.nn.sigmoid(f + 1.0) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+        h = jax.nn.sigmoid(o) * jnp.tanh(c)
+        return (c, h), h
+
+
+class InverseDynamicsNet(nn.Module):
+    """FC(tanh) x 3 -> LSTM -> linear action head; one step, carry explicit."""
+
+    hidden: tuple[int, ...]
+    lstm_size: int
+    action_size: int
+
+    @nn.compact
+    def __call__(self, carry, x_t, x_next):
+        z = jnp.concatenate([x_t, x_next], axis=-1)
+        for width in self.hidden:
+            z = jnp.tanh(nn.Dense(width)(z))
+        carry, h = LSTMCell(self.lstm_size)(carry, z)
+        return carry, nn.Dense(self.action_size)(h)
+
+
+@struct.dataclass
+class InverseDynamicsState:
+    """Parameters, optimiser state, state-normalisation statistics, update counter."""
+
+    params: Any
+    opt_state: optax.OptState
+    normalizer: running_statistics.RunningStatisticsState
+    updates: jax.Array
+
+
+def _net(config: InverseDynamicsConfig, action_size: int) -> InverseDynamicsNet:
+    return InverseDynamicsNet(tuple(config.hidden), config.lstm_size, action_size)
+
+
+def initial_carry(config: InverseDynamicsConfig, batch_shape: tuple[int, ...] = ()):
+    """Zero LSTM state (start of an episode)."""
+    zeros = jnp.zeros(batch_shape + (config.lstm_size,))
+    return zeros, zeros
+
+
+def _optimizer(config: InverseDynamicsConfig) -> optax.GradientTransformation:
+    chain = [optax.adam(config.learning_rate)]
+    if config.max_grad_norm > 0:
+        chain.insert(0, optax.clip_by_global_norm(config.max_grad_norm))
+    return optax.chain(*chain)
+
+
+def init(key: jax.Array, state_size: int, action_size: int, config: InverseDynamicsConfig) -> InverseDynamicsState:
+    """A fresh model for states of ``state_size`` and actions of ``action_size``."""
+    config.validate()
+    x = jnp.zeros(state_size)
+    params = _net(config, action_size).init(key, initial_carry(config), x, x)
+    return InverseDynamicsState(
+        params=params,
+        opt_state=_optimizer(config).init(params),
+        normalizer=running_statistics.init_state(jax.ShapeDtypeStruct((state_size,), jnp.float32)),
+        updates=jnp.zeros((), jnp.int32),
+    )
+
+
+def _normalise(state: InverseDynamicsState, config: InverseDynamicsConfig, x: jax.Array) -> jax.Array:
+    if not config.normalize_states:
+        return x
+    return running_statistics.normalize(x, state.normalizer)
+
+
+def predict(state: InverseDynamicsState, config: InverseDynamicsConfig, action_size: int, carry, x_t, x_next,
+            params: Any = None):
+    """One step: (next carry, predicted action) for states ``x_t`` -> ``x_next`` (any batch shape)."""
+    params = state.params if params is None else params
+    return _net(config, action_size).apply(params, carry, _normalise(state, config, x_t), _normalise(state, config, x_next))
+
+
+def loss_fn(config: InverseDynamicsConfig, action: jax.Array, predicted: jax.Array) -> jax.Array:
+    """L_I = beta * ||a - a_hat||^2 over the last axis."""
+    return config.beta * jnp.sum((action - predicted) ** 2, axis=-1)
+
+
+def episode_losses(state: InverseDynamicsState, config: InverseDynamicsConfig, states: jax.Array, actions: jax.Array,
+                   params: Any = None) -> jax.Array:
+    """Per-step L_I along episodes: states (..., T + 1, dx), actions (..., T, da) -> (..., T),
+    the LSTM carried from each episode's start."""
+    action_size = actions.shape[-1]
+    carry0 = initial_carry(config, actions.shape[:-2])
+    xs = (jnp.moveaxis(states[..., :-1, :], -2, 0), jnp.moveaxis(states[..., 1:, :], -2, 0))
+
+    def step(carry, x):
+        carry, pred = predict(state, config, action_size, carry, x[0], x[1], params)
+        return carry, pred
+
+    _, preds = jax.lax.scan(step, carry0, xs)
+    return loss_fn(config, actions, jnp.moveaxis(preds, 0, -2))
+
+
+def _batch_loss(params, state, config, states, actions, t):
+    losses = episode_losses(state, config, states, actions, params)  # (B, T)
+    picked = jnp.take_along_axis(losses, t[:, None], axis=1)[:, 0]
+    return jnp.mean(picked), picked
+
+
+def update(state: InverseDynamicsState, config: InverseDynamicsConfig, buffer: buffers.EpisodeBuffer, key: jax.Array,
+           batches: int) -> tuple[InverseDynamicsState, dict[str, jax.Array]]:
+    """``batches`` Adam steps on uniform minibatches of ``config.batch_size`` transitions
+    from ``buffer``. Metrics: mean loss and every sampled transition's loss (before each
+    step; for the loss-density plots)."""
+    optimizer = _optimizer(config)
+    grad_fn = jax.grad(_batch_loss, has_aux=True)
+
+    def one(carry, k):
+        params, opt_state = carry
+        ep, t = buffers.sample_transitions(buffer, k, config.batch_size)
+        grads, picked = grad_fn(params, state, config, buffer.states[ep], buffer.actions[ep], t)
+        upd, opt_state = optimizer.update(grads, opt_state, params)
+        return (optax.apply_updates(params, upd), opt_state), picked
+
+    (params, opt_state), picked = jax.lax.scan(one, (state.params, state.opt_state), jax.random.split(key, batches))
+    new = state.replace(params=params, opt_state=opt_state, updates=state.updates + batches)
+    return new, {"model_loss": jnp.mean(picked), "batch_losses": picked}
+
+
+def observe(state: InverseDynamicsState, config: InverseDynamicsConfig, states: jax.Array) -> InverseDynamicsState:
+    """Fold newly collected states (..., dx) into the normalisation statistics."""
+    if not config.normalize_states:
+        return state
+    return state.replace(normalizer=running_statistics.update(state.normalizer, states.reshape(-1, states.shape[-1])))
