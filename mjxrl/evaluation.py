@@ -21,13 +21,15 @@ Controller = Callable[[Any, jax.Array, jax.Array], tuple[Any, jax.Array]]
 
 
 def follow_expert(env: core.Env, controller: Controller, carry0: Any, starts: core.EpisodeStart,
-                  expert_states: jax.Array, state_key: str = "observation") -> dict[str, jax.Array]:
+                  expert_states: jax.Array, state_key: str = "observation",
+                  batched_carry: bool = False) -> dict[str, jax.Array]:
     """Run ``controller`` along expert episodes (batched; jittable).
 
     Args:
       env: the task (single-instance API; vmapped here).
       controller: ``(carry, x_t, x_target) -> (carry, action)`` for one episode.
-      carry0: the controller's initial carry for one episode.
+      carry0: the controller's initial carry for one episode (every episode starts from
+        it), or per episode (leading axis N) with ``batched_carry``.
       starts: the episodes' recorded starts (batched ``EpisodeStart``).
       expert_states: (N, T + 1, dx) the expert's observed states (``obs[state_key]``).
 
@@ -35,7 +37,7 @@ def follow_expert(env: core.Env, controller: Controller, carry0: Any, starts: co
     """
     horizon = expert_states.shape[1] - 1
 
-    def one(start, targets):
+    def one(start, targets, carry0):
         s0 = env.reset_to(start, jax.random.key(0))
 
         def body(carry, target):
@@ -50,7 +52,7 @@ def follow_expert(env: core.Env, controller: Controller, carry0: Any, starts: co
 
     if horizon < 1:
         raise ValueError("expert episodes need at least two states")
-    success, states = jax.vmap(one)(starts, expert_states)
+    success, states = jax.vmap(one, in_axes=(0, 0, 0 if batched_carry else None))(starts, expert_states, carry0)
     return {"success": success, "states": states}
 
 

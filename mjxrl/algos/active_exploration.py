@@ -406,7 +406,7 @@ class RunResult:
 
 
 def train(problem: Problem, seeds: int | list[int], *, keep_losses: bool = False, verbose: bool = True,
-          prefix: str = "") -> RunResult:
+          label: str = "") -> RunResult:
     """Run ``problem.config.method`` for every seed, vmapped in one jitted program per
     evaluation chunk; prints progress after each chunk."""
     import time
@@ -431,7 +431,7 @@ def train(problem: Problem, seeds: int | list[int], *, keep_losses: bool = False
             losses.append(np.asarray(metrics["batch_losses"]))
         if verbose:
             s = success[-1]
-            print(f"{prefix}{cfg.method:>9} {samples[-1]:>8,} samples  success {s.mean():.3f} "
+            print(f"{label or cfg.method:>9} {samples[-1]:>8,} samples  success {s.mean():.3f} "
                   f"(min {s.min():.2f} max {s.max():.2f}, {len(seed_list)} seeds)  model loss "
                   f"{float(np.asarray(metrics['model_loss']).mean()):.3f}  {time.perf_counter() - t0:.0f} s", flush=True)
     curves = np.stack(success, axis=1)  # (seeds, evals + 1)

@@ -1,0 +1,250 @@
+"""Hong et al. (CoRL 2019), "Adversarial Active Exploration for Inverse Dynamics Model
+Learning", on mjxrl's Fetch and HandReach tasks (``mjxrl.algos.active_exploration``).
+
+Experiments (one command each; JSON per task under ``experiments/results/<exp>/`` with
+per-seed curves, final means and 95% confidence intervals, a PNG, and a printed table):
+
+* ``fig2``: success rate vs collected samples, five methods per task.
+* ``fig3``: density (KDE) of L_I over the first 2K model batches: ours with and without
+  stabilisation, and random.
+* ``fig4``: learning curves with and without stabilisation.
+* ``fig5``: delta sweep {0, 0.1, 1.5, 10, 100}.
+
+The seeds of a method run vmapped in one jitted program. ``--quick`` (3 seeds, 6K
+samples, a 64-unit model, 50 evaluation episodes) runs on a CPU in minutes; the default
+is the paper's setting (20 seeds, 100K samples, 256-unit model, 25 model batches per
+episode, 500 evaluation episodes), sized for one GPU.
+
+Usage::
+
+    python -m experiments.adversarial_exploration fig2 --tasks FetchReach --quick
+    python -m experiments.adversarial_exploration fig2 --tasks FetchPush   # on the GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+import mjxrl
+from mjxrl import demos as demos_lib
+from mjxrl.algos import active_exploration as ae
+from mjxrl.algos import inverse_dynamics as idm
+
+TASKS = ("FetchReach", "FetchPush", "FetchPickAndPlace", "FetchSlide", "HandReach")
+EXPERIMENTS = ("fig2", "fig3", "fig4", "fig5")
+DELTAS = (0.0, 0.1, 1.5, 10.0, 100.0)
+RESULTS = pathlib.Path(__file__).parent / "results"
+DEMO_CACHE = pathlib.Path.home() / ".cache" / "mjxrl" / "demos"
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    """Run size: the paper's (default) or ``--quick``."""
+
+    seeds: int = 20
+    train_demos: int = 1000
+    eval_demos: int = 500
+    config: ae.ExplorationConfig = ae.ExplorationConfig()
+
+
+def quick_budget() -> Budget:
+    """CPU-sized: 3 seeds, 10 envs x 50 steps per round, 6K samples, small model."""
+    cfg = ae.ExplorationConfig(
+        num_envs=10, total_samples=6000, eval_every=2000, model_batches_per_episode=5, warmup_samples=2000,
+        model=idm.InverseDynamicsConfig(hidden=(64, 64, 64), lstm_size=64),
+        agent=dataclasses.replace(ae.default_ppo(), num_minibatches=10, num_updates_per_batch=4),
+    )
+    return Budget(seeds=3, train_demos=200, eval_demos=50, config=cfg)
+
+
+def task_config(budget: Budget, task: str) -> ae.ExplorationConfig:
+    """The budget's config; HandReach's warm-up stays 30K in the full budget (paper)."""
+    cfg = budget.config
+    if cfg.warmup_samples >= 0 and task != "HandReach":
+        cfg = dataclasses.replace(cfg, warmup_samples=0)
+    return cfg
+
+
+def load_demos(env, task: str, budget: Budget, quick: bool):
+    """Train and held-out expert demonstrations (successful, non-trivial as in the paper),
+    collected once and cached under ``~/.cache/mjxrl/demos``."""
+    n = budget.train_demos + budget.eval_demos
+    path = DEMO_CACHE / f"{task}_{n}_seed0.npz"
+    if path.exists():
+        data = demos_lib.load(path, env=env, env_id=task)
+    else:
+        print(f"collecting {n} {task} demonstrations (cached at {path})", flush=True)
+        data, _ = demos_lib.collect(env, task, n, filter_trivial=True, seed=0, verbose=False)
+        demos_lib.save(data, path)
+    train, held_out = demos_lib.split(data, budget.eval_demos / n, seed=0)
+    return train, held_out
+
+
+def run_methods(task: str, variants: dict[str, ae.ExplorationConfig], budget: Budget, quick: bool,
+                keep_losses: bool = False) -> dict[str, Any]:
+    """Train every named variant on ``task``; per-variant curves and summaries."""
+    env = mjxrl.make(task)
+    train, held_out = load_demos(env, task, budget, quick)
+    out: dict[str, Any] = {}
+    for name, cfg in variants.items():
+        problem = ae.make_problem(env, task, cfg, train, held_out)
+        res = ae.train(problem, budget.seeds, keep_losses=keep_losses, label=f"{task} {name}")
+        curves = np.asarray(res.success)
+        out[name] = {"method": cfg.method, "samples": res.samples, "success_per_seed": curves.tolist(),
+                     "mean": curves.mean(0).tolist(), "ci95": ci95(curves).tolist(), "final_mean": float(curves[:, -1].mean()),
+                     "final_ci95": float(ci95(curves)[-1]), "seconds": res.seconds,
+                     "config": _config_dict(cfg)}
+        if keep_losses:
+            out[name]["batch_losses"] = res.batch_losses
+    return out
+
+
+def ci95(curves: np.ndarray) -> np.ndarray:
+    """Half-width of the 95% normal confidence interval of the mean over seeds."""
+    return 1.96 * curves.std(0, ddof=1) / np.sqrt(curves.shape[0]) if curves.shape[0] > 1 else np.zeros(curves.shape[1])
+
+
+def _config_dict(cfg) -> dict[str, Any]:
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+
+
+def _meta(exp: str, task: str, budget: Budget, quick: bool) -> dict[str, Any]:
+    return {"experiment": exp, "task": task, "quick": quick, "seeds": budget.seeds, "device": str(jax.devices()[0]),
+            "jax": jax.__version__, "command": " ".join(["python -m experiments.adversarial_exploration"] + sys.argv[1:]),
+            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+
+
+def plot_curves(path: pathlib.Path, title: str, runs: dict[str, Any]) -> None:
+    """Mean success vs samples with a 95% CI band per variant."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for name, r in runs.items():
+        x, m, c = np.asarray(r["samples"]), np.asarray(r["mean"]), np.asarray(r["ci95"])
+        ax.plot(x, m, label=name)
+        ax.fill_between(x, m - c, m + c, alpha=0.2)
+    ax.set(xlabel="collected samples", ylabel="success rate", title=title, ylim=(0, 1))
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_kde(path: pathlib.Path, title: str, losses: dict[str, np.ndarray], delta: float) -> dict[str, Any]:
+    """KDE of L_I per variant; returns each density's mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy.stats import gaussian_kde
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    hi = max(np.quantile(v, 0.99) for v in losses.values())
+    grid = np.linspace(0, hi, 400)
+    modes = {}
+    for name, v in losses.items():
+        sample = v if v.size <= 20000 else np.random.default_rng(0).choice(v, 20000, replace=False)
+        density = gaussian_kde(sample)(grid)
+        modes[name] = float(grid[np.argmax(density)])
+        ax.plot(grid, density, label=f"{name} (mode {modes[name]:.2f})")
+    ax.axvline(delta, ls=":", c="k")
+    ax.set(xlabel="L_I", ylabel="density", title=title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return modes
+
+
+def _table(task: str, runs: dict[str, Any]) -> None:
+    print(f"\n{task}: final success (mean +- 95% CI over seeds)")
+    for name, r in sorted(runs.items(), key=lambda kv: -kv[1]["final_mean"]):
+        print(f"  {name:>14} {r['final_mean']:.3f} +- {r['final_ci95']:.3f}  at {r['samples'][-1]:,} samples ({r['seconds']:.0f} s)")
+
+
+def _write(exp: str, task: str, payload: dict[str, Any], out: pathlib.Path) -> pathlib.Path:
+    folder = out / exp
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{task}.json"
+    path.write_text(json.dumps(payload, indent=1))
+    return path
+
+
+def variants_for(exp: str, cfg: ae.ExplorationConfig, methods: list[str]) -> dict[str, ae.ExplorationConfig]:
+    """The named configs an experiment compares."""
+    if exp == "fig2":
+        return {m: dataclasses.replace(cfg, method=m) for m in methods}
+    if exp in ("fig3", "fig4"):
+        out = {"ours (w stab)": dataclasses.replace(cfg, method="ours"),
+               "ours (w/o stab)": dataclasses.replace(cfg, method="ours", stabilise=False)}
+        if exp == "fig3":
+            out["random"] = dataclasses.replace(cfg, method="random")
+        return out
+    return {f"ours ({d:g})": dataclasses.replace(cfg, method="ours", delta=d) for d in DELTAS}
+
+
+def run_experiment(exp: str, task: str, budget: Budget, quick: bool, methods: list[str],
+                   out: pathlib.Path = RESULTS) -> pathlib.Path:
+    """Run one experiment on one task; write its JSON and PNG, print its table."""
+    cfg = task_config(budget, task)
+    variants = variants_for(exp, cfg, methods)
+    t0 = time.perf_counter()
+    runs = run_methods(task, variants, budget, quick, keep_losses=exp == "fig3")
+    payload = {**_meta(exp, task, budget, quick), "wall_seconds": time.perf_counter() - t0}
+    folder = out / exp
+    folder.mkdir(parents=True, exist_ok=True)
+    if exp == "fig3":
+        first = {}
+        for name, r in runs.items():
+            per_round = np.asarray(r.pop("batch_losses"))  # (seeds, rounds, batches, batch)
+            first[name] = per_round.reshape(per_round.shape[0], -1, per_round.shape[-1])[:, :2000].ravel()
+        payload["kde_modes"] = plot_kde(folder / f"{task}.png", f"{task}: L_I, first 2K batches", first, cfg.delta)
+        payload["loss_quantiles"] = {k: np.quantile(v, [0.1, 0.5, 0.9]).tolist() for k, v in first.items()}
+    else:
+        plot_curves(folder / f"{task}.png", f"{task} ({exp})", runs)
+    payload["runs"] = runs
+    path = _write(exp, task, payload, out)
+    _table(task, runs)
+    print(f"wrote {path} and {path.with_suffix('.png')} ({payload['wall_seconds']:.0f} s)")
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("experiment", choices=EXPERIMENTS)
+    p.add_argument("--tasks", default=",".join(TASKS), help=f"comma-separated, from {', '.join(TASKS)}")
+    p.add_argument("--methods", default=",".join(ae.METHODS), help="fig2 only")
+    p.add_argument("--seeds", type=int, default=0, help="0: the budget's (20, quick 3)")
+    p.add_argument("--quick", action="store_true", help="CPU-sized budget")
+    p.add_argument("--out", default=str(RESULTS), help="results folder (default experiments/results)")
+    args = p.parse_args(argv)
+    tasks = [t for t in args.tasks.split(",") if t]
+    bad = [t for t in tasks if t not in TASKS]
+    if bad:
+        p.error(f"unknown task(s) {', '.join(bad)}; valid: {', '.join(TASKS)}")
+    methods = [m for m in args.methods.split(",") if m]
+    if any(m not in ae.METHODS for m in methods):
+        p.error(f"unknown method in {args.methods!r}; valid: {', '.join(ae.METHODS)}")
+    budget = quick_budget() if args.quick else Budget()
+    if args.seeds:
+        budget = dataclasses.replace(budget, seeds=args.seeds)
+    for task in tasks:
+        run_experiment(args.experiment, task, budget, args.quick, methods, pathlib.Path(args.out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
