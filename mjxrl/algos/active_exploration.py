@@ -90,6 +90,7 @@ class ExplorationConfig:
     icm_hidden: tuple[int, ...] = (64,)
     icm_inverse_weight: float = 0.8  # Pathak et al.: (1 - beta) L_inverse + beta L_forward, beta = 0.2
     icm_batches: int = 50
+    model_actions: int = -1  # action dims the model predicts; -1: 3 on blocked-gripper Fetch tasks, else all
     model: idm.InverseDynamicsConfig = idm.InverseDynamicsConfig()
     agent: ppo.PPOConfig = dataclasses.field(default_factory=default_ppo)
 
@@ -113,6 +114,16 @@ class ExplorationConfig:
         if self.warmup_samples >= 0:
             return self.warmup_samples
         return 30_000 if env_id == "HandReach" else 0
+
+    def model_action_size(self, env_id: str, action_size: int) -> int:
+        """Action dims the model predicts: the paper's model "infers the gripper's action
+        in 3-dimensional space" on the arm tasks; the gripper command a[3] has no effect
+        where the gripper is blocked (Reach, Push, Slide), so it is left out there (it
+        would only add irreducible noise to L_I and to the agent's reward). PickAndPlace
+        needs the grasp: all 4."""
+        if self.model_actions > 0:
+            return min(self.model_actions, action_size)
+        return 3 if env_id in ("FetchReach", "FetchPush", "FetchSlide") else action_size
 
     def validate(self) -> None:
         """Raise ``ValueError`` on values that cannot work."""
@@ -171,7 +182,8 @@ class Problem:
     env_id: str
     config: ExplorationConfig
     state_size: int
-    action_size: int
+    action_size: int  # the env's
+    model_action_size: int  # what the model predicts (the leading action dims)
     train_states: jax.Array | None  # (N, T + 1, dx) demo states (method demo)
     train_actions: jax.Array | None
     eval_starts: core.EpisodeStart
@@ -189,7 +201,8 @@ def make_problem(env: core.Env, env_id: str, config: ExplorationConfig, train_de
     starts = core.EpisodeStart(**{k: jnp.asarray(v) for k, v in eval_demos.start.items()})
     train_states = jnp.asarray(train_demos.obs[STATE_KEY]) if train_demos is not None else None
     train_actions = jnp.asarray(train_demos.actions) if train_demos is not None else None
-    return Problem(env, env_id, config, state_size, env.action_size, train_states, train_actions,
+    return Problem(env, env_id, config, state_size, env.action_size,
+                   config.model_action_size(env_id, env.action_size), train_states, train_actions,
                    starts, jnp.asarray(eval_demos.obs[STATE_KEY]))
 
 
@@ -272,8 +285,8 @@ def init(problem: Problem, key: jax.Array) -> ExplorationState:
         noise = NoiseState(params=params, sigma=jnp.asarray(cfg.noise_init, jnp.float32))
     del env
     return ExplorationState(
-        model=idm.init(k_model, problem.state_size, problem.action_size, cfg.model),
-        buffer=buffers.episode_buffer(episodes, cfg.horizon, problem.state_size, problem.action_size),
+        model=idm.init(k_model, problem.state_size, problem.model_action_size, cfg.model),
+        buffer=buffers.episode_buffer(episodes, cfg.horizon, problem.state_size, problem.model_action_size),
         agent=agent, noise=noise, icm=icm, key=key,
         samples=jnp.zeros((), jnp.int32), rounds=jnp.zeros((), jnp.int32),
     )
@@ -340,8 +353,9 @@ def round_step(problem: Problem, st: ExplorationState) -> tuple[ExplorationState
     else:
         states, actions, raw, logp = _collect(problem, st, k_col, warm)
     agent, noise, icm = st.agent, st.noise, st.icm
+    model_actions = actions[..., : problem.model_action_size]
     if cfg.method == "ours":
-        loss = idm.episode_losses(st.model, cfg.model, states, actions)  # the current model, raw scale
+        loss = idm.episode_losses(st.model, cfg.model, states, model_actions)  # the current model, raw scale
         reward = stabilise(loss, cfg.delta) if cfg.stabilise else loss
         metrics.update(agent_loss_mean=loss.mean(), agent_reward_mean=reward.mean())
     if cfg.method == "curiosity":
@@ -362,7 +376,7 @@ def round_step(problem: Problem, st: ExplorationState) -> tuple[ExplorationState
         sigma = jnp.where(dist > cfg.noise_target, noise.sigma / cfg.noise_adapt, noise.sigma * cfg.noise_adapt)
         noise = noise.replace(sigma=jnp.where(warm, noise.sigma, sigma))
         metrics.update(noise_sigma=noise.sigma, noise_distance=dist)
-    buffer = buffers.insert(st.buffer, states, actions)
+    buffer = buffers.insert(st.buffer, states, model_actions)
     model = idm.observe(st.model, cfg.model, states)
     model, model_metrics = idm.update(model, cfg.model, buffer, k_model, cfg.model_batches_per_episode * cfg.num_envs)
     metrics.update(model_loss=model_metrics["model_loss"], batch_losses=model_metrics["batch_losses"])
@@ -375,8 +389,11 @@ def evaluate(problem: Problem, st: ExplorationState) -> jax.Array:
     """Success rate of the model following the held-out expert episodes."""
     cfg = problem.config
 
+    pad = problem.action_size - problem.model_action_size
+
     def controller(carry, x, target):
-        return idm.predict(st.model, cfg.model, problem.action_size, carry, x, target)
+        carry, action = idm.predict(st.model, cfg.model, problem.model_action_size, carry, x, target)
+        return carry, jnp.concatenate([action, jnp.zeros(pad)])
 
     return evaluation.success_rate(problem.env, controller, idm.initial_carry(cfg.model), problem.eval_starts,
                                    problem.eval_states, STATE_KEY)
