@@ -30,7 +30,9 @@ for the agent are computed with the model as it is before that round's model upd
 For HandReach, ``ours``, ``curiosity`` and ``noise`` start from ``warmup_samples``
 (default 30K there, 0 elsewhere) of random actions, which count towards the budget.
 
-Choices where the paper is silent (config fields): beta = 1; PPO after Schulman et al.
+Choices where the paper is silent (config fields): beta = 1 (with it, FetchReach's L_I
+drops below delta = 1.5 early, where -|L - delta| = L - delta is just a shifted reward:
+the transform binds only while losses exceed delta; ``benchmarks/NOTES.md``); PPO after Schulman et al.
 2017's MuJoCo settings (policy 64x64 tanh, 10 epochs, gamma 0.99, lambda 0.95) with
 Table 1's batch 2050 / minibatch 50 / lr 1e-3; the agent sees the model's state x
 (``obs["observation"]``), not the goal; the same model-update schedule for every method
