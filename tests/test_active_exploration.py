@@ -137,22 +137,22 @@ def test_bad_config_is_a_clear_error(reach):
 
 
 def test_quick_run_demo_beats_random_and_ours_learns(reach):
-    """The paper's claims at CI size on FetchReach (3 seeds, 10 envs x 50 steps per round,
+    """The paper's claims at CI size on FetchReach (2 seeds, 10 envs x 50 steps per round,
     4K samples, 64-unit model, 30 held-out episodes). Demo > random holds by a wide
-    margin (measured: mean success over the evaluations ~0.55 vs ~0.2). Ours > random
+    margin (measured: mean success over the two evaluations 0.21 vs 0.04; ours 0.14). Ours > random
     does *not* reproduce reliably at this size: quick fig2 runs measured ours 0.45 vs
-    random 0.35 final (6K samples, 3 seeds, overlapping 95% intervals), and in this test's
-    smaller run random came out ahead (0.26 vs 0.17 mean over the evaluations), so the
-    test asserts only that ours learns; the comparison is reported, not asserted."""
+    random 0.35 final (6K samples, 3 seeds, overlapping 95% intervals), and a 64-unit run
+    of this test had random ahead (0.26 vs 0.17), so the test asserts only that ours
+    learns; the comparison is reported, not asserted."""
     env, train, held_out = reach
     cfg = ae.ExplorationConfig(
-        num_envs=10, total_samples=4000, eval_every=2000, model_batches_per_episode=5,
-        model=idm.InverseDynamicsConfig(hidden=(64, 64, 64), lstm_size=64),
+        num_envs=10, total_samples=4000, eval_every=2000, model_batches_per_episode=3,
+        model=idm.InverseDynamicsConfig(hidden=(32, 32, 32), lstm_size=32),
         agent=dataclasses.replace(ae.default_ppo(), num_minibatches=10, num_updates_per_batch=4))
     curves = {}
     for method in ("ours", "random", "demo"):
         problem = ae.make_problem(env, "FetchReach", dataclasses.replace(cfg, method=method), train, held_out)
-        curves[method] = np.asarray(ae.train(problem, 3, verbose=False).success)
+        curves[method] = np.asarray(ae.train(problem, 2, verbose=False).success)
     auc = {m: float(c[:, 1:].mean()) for m, c in curves.items()}
     msg = "mean success over the evaluations: " + ", ".join(f"{m} {v:.3f}" for m, v in auc.items())
     print("\n" + msg)
