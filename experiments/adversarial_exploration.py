@@ -90,8 +90,9 @@ def load_demos(env, task: str, budget: Budget, quick: bool):
 
 
 def run_methods(task: str, variants: dict[str, ae.ExplorationConfig], budget: Budget, quick: bool,
-                keep_losses: bool = False) -> dict[str, Any]:
-    """Train every named variant on ``task``; per-variant curves and summaries."""
+                keep_losses: bool = False, on_result=None) -> dict[str, Any]:
+    """Train every named variant on ``task``; per-variant curves and summaries
+    (``on_result(runs)`` after each variant, so a killed run keeps the finished ones)."""
     env = mjxrl.make(task)
     train, held_out = load_demos(env, task, budget, quick)
     out: dict[str, Any] = {}
@@ -105,6 +106,8 @@ def run_methods(task: str, variants: dict[str, ae.ExplorationConfig], budget: Bu
                      "config": _config_dict(cfg)}
         if keep_losses:
             out[name]["batch_losses"] = res.batch_losses
+        if on_result is not None:
+            on_result(out)
     return out
 
 
@@ -201,8 +204,13 @@ def run_experiment(exp: str, task: str, budget: Budget, quick: bool, methods: li
     cfg = task_config(budget, task)
     variants = variants_for(exp, cfg, methods)
     t0 = time.perf_counter()
-    runs = run_methods(task, variants, budget, quick, keep_losses=exp == "fig3")
-    payload = {**_meta(exp, task, budget, quick), "wall_seconds": time.perf_counter() - t0}
+
+    def partial(runs: dict[str, Any]) -> None:  # finished variants survive a kill
+        done = {k: {f: v for f, v in r.items() if f != "batch_losses"} for k, r in runs.items()}
+        _write(exp, task, {**_meta(exp, task, budget, quick), "complete": False, "runs": done}, out)
+
+    runs = run_methods(task, variants, budget, quick, keep_losses=exp == "fig3", on_result=partial)
+    payload = {**_meta(exp, task, budget, quick), "complete": True, "wall_seconds": time.perf_counter() - t0}
     folder = out / exp
     folder.mkdir(parents=True, exist_ok=True)
     if exp == "fig3":
