@@ -64,7 +64,8 @@ Deviations from the reference model (all for MJX; the same model on every backen
     struck past the table's edge slides on instead of falling (the episode fails either
     way unless it comes back to the goal).
   * Solver: Newton with ``solver_iterations``/``ls_iterations`` (defaults below, chosen by
-    ``benchmarks/solver_settings.py`` and the stability test; the reference runs 100/50).
+    ``benchmarks/solver_settings.py``: 10/10 steps FetchPush identically to 100/50, 5/5 does not; the
+    reference runs 100/50).
   * PickAndPlace (gripper not blocked): the reference reads poses and velocities after
     ``mj_step``, i.e. one 2 ms substep before the new state; here they describe the new
     state on every task (as after the forward pass of the blocked-gripper tasks).
