@@ -68,7 +68,9 @@ but the reference's collision bits kept it builds a collision function for every
 candidate geom pair the broad phase allows (the hand's capsules, boxes and the
 forearm's convex mesh against the floor and each other): 724 constraint rows, 44 s to
 compile and 138 ms per control step for one env on a 2-core CPU. With only the 19
-explicit pairs: 112 rows, 24 s, 9 ms (``benchmarks/NOTES.md``, HandReach).
+explicit pairs: 112 rows, 24 s, 9 ms (``benchmarks/NOTES.md``, HandReach). On an H100 the
+default model compiles in 15 s and steps 4096 envs at 40K env steps/s (1.78x native
+MuJoCo on that machine's 16 cores; ``benchmarks/results/gpu_fetch_mjx_throughput.json``).
 """
 
 from __future__ import annotations
