@@ -274,7 +274,7 @@ def _perturb(params, sigma, key):
 
 def init(problem: Problem, key: jax.Array) -> ExplorationState:
     """A fresh run for one seed."""
-    cfg, env = problem.config, problem.env
+    cfg = problem.config
     k_model, k_agent, k_noise, k_icm, key = jax.random.split(key, 5)
     episodes = cfg.buffer_episodes or cfg.num_evals * cfg.rounds_per_eval * cfg.num_envs
     agent = noise = icm = None
@@ -285,7 +285,6 @@ def init(problem: Problem, key: jax.Array) -> ExplorationState:
     if cfg.method == "noise":
         params = _noise_net(cfg, problem.action_size).init(k_noise, jnp.zeros(problem.state_size))
         noise = NoiseState(params=params, sigma=jnp.asarray(cfg.noise_init, jnp.float32))
-    del env
     return ExplorationState(
         model=idm.init(k_model, problem.state_size, problem.model_action_size, cfg.model),
         buffer=buffers.episode_buffer(episodes, cfg.horizon, problem.state_size, problem.model_action_size),
