@@ -84,6 +84,8 @@ class _Group:
     index: np.ndarray  # positions in Scene.geom_ids
     size: np.ndarray  # [n, 3]
     planes: np.ndarray | None = None  # meshes: [n, K, 4] (normal, offset), n.x <= offset inside
+    box: np.ndarray | None = None  # meshes: [n, 2, 3] centre and half-size of the local bounding box
+    candidates: int = 0  # meshes: per ray, only this many nearest bounding boxes get the plane test (0: all)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -210,18 +212,22 @@ def mesh_proxy_planes(vertices: np.ndarray, max_planes: int = 64) -> np.ndarray:
     return np.concatenate([keep, kdop]).astype(np.float32)
 
 
-def _mesh_planes(m: mujoco.MjModel, geoms: Sequence[int], max_planes: int) -> np.ndarray:
-    per_geom = []
+def _mesh_planes(m: mujoco.MjModel, geoms: Sequence[int], max_planes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Padded proxy planes [n, K, 4] and local bounding boxes [n, 2, 3] (centre, half-size)."""
+    per_geom, boxes = [], []
     for g in geoms:
         mesh = m.geom_dataid[g]
         adr, n = m.mesh_vertadr[mesh], m.mesh_vertnum[mesh]
-        per_geom.append(mesh_proxy_planes(np.asarray(m.mesh_vert[adr: adr + n], np.float64), max_planes))
+        vert = np.asarray(m.mesh_vert[adr: adr + n], np.float64)
+        per_geom.append(mesh_proxy_planes(vert, max_planes))
+        lo, hi = vert.min(0), vert.max(0)
+        boxes.append([(lo + hi) / 2, (hi - lo) / 2 + 1e-5])
     k = max(len(p) for p in per_geom)
     out = np.zeros((len(geoms), k, 4), np.float32)
     out[..., 3] = 1.0  # padding: 0.x <= 1 holds everywhere
     for i, p in enumerate(per_geom):
         out[i, : len(p)] = p
-    return out
+    return out, np.asarray(boxes, np.float32)
 
 
 def _camera_rays(m: mujoco.MjModel, cam: int, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
@@ -245,7 +251,8 @@ def make_scene(
     hidden_geoms: Sequence[str | int] = (),
     geom_groups: Sequence[int] = (0, 1, 2),
     shadows: bool = False,
-    max_mesh_planes: int = 64,
+    max_mesh_planes: int = 40,
+    mesh_candidates: int = 2,
     background: Sequence[float] = (0.0, 0.0, 0.0),
 ) -> Scene:
     """Precompute what rendering ``camera`` of ``mj_model`` needs.
@@ -259,6 +266,9 @@ def make_scene(
       geom_groups: the visible geom groups (MuJoCo's default: 0, 1, 2).
       shadows: cast hard shadows from the lights with ``castshadow`` (doubles the cost).
       max_mesh_planes: face budget of each mesh's convex proxy (>= 26).
+      mesh_candidates: per ray, only the meshes whose bounding boxes it enters first (this
+        many) get the exact proxy test; 0 tests every mesh. A ray that crosses more boxes
+        than this before reaching its true hit can miss it (rare: boxes are tight).
       background: colour where no geom is hit, in [0, 1].
     """
     if height < 1 or width < 1:
@@ -284,8 +294,13 @@ def make_scene(
         idx = np.flatnonzero(m.geom_type[geom_ids] == t) if len(geom_ids) else np.zeros(0, np.int64)
         if not len(idx):
             continue
-        planes = _mesh_planes(m, geom_ids[idx], max_mesh_planes) if t == int(G.mjGEOM_MESH) else None
-        groups.append(_Group(int(t), idx, np.asarray(m.geom_size[geom_ids[idx]], np.float32), planes))
+        size = np.asarray(m.geom_size[geom_ids[idx]], np.float32)
+        if t == int(G.mjGEOM_MESH):
+            planes, box = _mesh_planes(m, geom_ids[idx], max_mesh_planes)
+            k = mesh_candidates if 0 < mesh_candidates < len(idx) else 0
+            groups.append(_Group(int(t), idx, size, planes, box, k))
+        else:
+            groups.append(_Group(int(t), idx, size))
     tex = [_plane_texture(m, int(g)) for g in geom_ids]
     tex_ids = sorted({t for t, _ in tex if t >= 0})
     rays, axial = _camera_rays(m, cam, height, width)
@@ -387,15 +402,15 @@ def _dot3(a, b):
 
 
 def _hit_polytope(o, d, planes):
-    """Convex polytope {x: n.x <= h}: planes [..., K, 4]; o, d [..., 3]."""
+    """Convex polytopes {x: n.x <= h}: planes [..., K, 4]; o, d [..., 3] broadcast against planes[..., 0, :]."""
     n, h = planes[..., :3], planes[..., 3]
     den = _dot3(d[..., None, :], n)
     num = h - _dot3(o[..., None, :], n)
     t = num / jnp.where(den == 0, 1.0, den)
     enter = jnp.max(jnp.where(den < 0, t, -_INF), -1)
     leave = jnp.min(jnp.where(den > 0, t, _INF), -1)
-    parallel_out = jnp.any((den == 0) & (num < 0), -1)
-    return jnp.where((enter <= leave) & (enter > 0) & ~parallel_out, enter, _INF)
+    outside = jnp.any((den == 0) & (num < 0), -1)
+    return jnp.where((enter <= leave) & (enter > 0) & ~outside, enter, _INF)
 
 
 _HIT = {int(G.mjGEOM_PLANE): _hit_plane, int(G.mjGEOM_SPHERE): _hit_sphere, int(G.mjGEOM_CAPSULE): _hit_capsule,
@@ -451,18 +466,42 @@ def _nearest(scene: Scene, pos, mat, origin, dirs, shared_origin: bool):
         else:
             o = _to_local(rot[None], origin[:, None] - p[None])
         d = _to_local(rot[None], dirs[:, None])  # [R, n, 3]
+        ids = jnp.broadcast_to(jnp.asarray(grp.index, jnp.int32), d.shape[:2])
         if grp.type == int(G.mjGEOM_MESH):
-            t = _hit_polytope(o, d, jnp.asarray(grp.planes)[None])
+            t, ids = _hit_meshes(grp, jnp.broadcast_to(o, d.shape), d, ids)
         else:
             t = _HIT[grp.type](o, d, jnp.asarray(grp.size)[None])
         ts.append(t)
-        idx.append(grp.index)
+        idx.append(ids)
     if not ts:
         return jnp.full(dirs.shape[:1], _INF), jnp.zeros(dirs.shape[:1], jnp.int32)
     t_all = jnp.concatenate(ts, axis=-1)
-    order = np.concatenate(idx)
-    k = jnp.argmin(t_all, -1)
-    return jnp.take_along_axis(t_all, k[:, None], 1)[:, 0], jnp.asarray(order, jnp.int32)[k]
+    k = jnp.argmin(t_all, -1)[:, None]
+    return jnp.take_along_axis(t_all, k, 1)[:, 0], jnp.take_along_axis(jnp.concatenate(idx, -1), k, 1)[:, 0]
+
+
+def _box_entry(o, d, centre, half):
+    """Where a ray enters an axis-aligned box (0 when it starts inside), inf on a miss."""
+    inv = 1.0 / jnp.where(jnp.abs(d) > 1e-12, d, 1e-12)
+    t1, t2 = (centre - half - o) * inv, (centre + half - o) * inv
+    near = jnp.maximum(jnp.max(jnp.minimum(t1, t2), -1), 0.0)
+    far = jnp.min(jnp.maximum(t1, t2), -1)
+    return jnp.where(near <= far, near, _INF)
+
+
+def _hit_meshes(grp: _Group, o, d, ids):
+    """Mesh proxies: o, d [R, n, 3] local; returns t and geom positions [R, c] (c = candidates or n)."""
+    box = jnp.asarray(grp.box)
+    planes = jnp.asarray(grp.planes)
+    if not grp.candidates:
+        t = _hit_polytope(o, d, planes)
+        return jnp.where(jnp.isfinite(_box_entry(o, d, box[None, :, 0], box[None, :, 1])), t, _INF), ids
+    entry = _box_entry(o, d, box[None, :, 0], box[None, :, 1])  # [R, n]
+    _, cand = jax.lax.top_k(-entry, grp.candidates)  # [R, c] nearest boxes first
+    take = lambda x: jnp.take_along_axis(x, cand[..., None], 1)  # noqa: E731
+    t = _hit_polytope(take(o), take(d), planes[cand])  # planes [R, c, K, 4]
+    t = jnp.where(jnp.isfinite(jnp.take_along_axis(entry, cand, 1)), t, _INF)
+    return t, jnp.take_along_axis(ids, cand, 1)
 
 
 def _shade_normals(scene: Scene, pos, mat, origin, dirs, t, w):
@@ -527,6 +566,18 @@ def render_poses(scene: Scene, poses: Poses, appearance: Appearance | None = Non
         light = light + app.light_diffuse[i] * lambert[:, None]
     rgb = jnp.where(hit[:, None], base * jnp.clip(light, 0.0, 1.0), jnp.asarray(scene.background))
     return _frame(rgb, depth, seg, h, wd)
+
+
+def render_batch(scene: Scene, poses: Poses, appearance: Appearance | None = None, chunk: int = 0) -> Frame:
+    """Frames of a batch of poses (leading axis), ``chunk`` simulations at a time (0: all at once).
+
+    Chunking bounds the memory of the per-ray intermediates at large batches.
+    """
+    fn = lambda args: render_poses(scene, *args)  # noqa: E731
+    args = (poses, appearance)
+    if chunk and chunk < poses.geom_xpos.shape[0]:
+        return jax.lax.map(fn, args, batch_size=chunk)
+    return jax.vmap(fn)(args)
 
 
 def _frame(rgb, depth, seg, h, w) -> Frame:

@@ -22,7 +22,7 @@ import numpy as np
 
 def reference_frames(mj_model, camera: str, height: int, width: int, qpos: np.ndarray,
                      mocap_pos: np.ndarray | None = None, mocap_quat: np.ndarray | None = None,
-                     hidden_geoms: tuple[int, ...] = (), gl: str = "egl") -> dict[str, np.ndarray]:
+                     hidden_geoms: tuple[int, ...] = (), gl: str = "egl", timeout: float = 300) -> dict[str, np.ndarray]:
     """rgb [N, H, W, 3], depth [N, H, W], segmentation [N, H, W] (geom id, -1 elsewhere) of N states,
     and ``rgb_frames_per_s``: the RGB render-and-read-back rate of the one GL context.
 
@@ -39,8 +39,8 @@ def reference_frames(mj_model, camera: str, height: int, width: int, qpos: np.nd
                                hidden=list(hidden_geoms)))
         np.savez(src, qpos=qpos, meta=np.array(meta), **extra)
         env = dict(os.environ, MUJOCO_GL=gl, PYOPENGL_PLATFORM=gl, JAX_PLATFORMS="cpu")
-        res = subprocess.run([sys.executable, "-m", "mjxrl.render_reference", src, dst], env=env, capture_output=True, text=True, timeout=600)
-        if res.returncode:
+        res = subprocess.run([sys.executable, "-m", "mjxrl.render_reference", src, dst], env=env, capture_output=True, text=True, timeout=timeout)
+        if res.returncode:  # also: no GL context on this machine
             raise RuntimeError(f"native renderer failed (MUJOCO_GL={gl}):\n{res.stderr[-3000:]}")
         with np.load(dst) as f:
             out = {k: f[k] for k in f.files}
