@@ -20,14 +20,24 @@ def _manager(directory: pathlib.Path, max_to_keep: int = 3) -> ocp.CheckpointMan
     return ocp.CheckpointManager(directory.absolute(), options=options)
 
 
+def _to_host(state: Any) -> Any:
+    # Checkpoints hold whole host arrays, so a state sharded over any devices restores on
+    # any others; under multi-host jax.distributed a shard may live on another process.
+    if any(isinstance(x, jax.Array) and not x.is_fully_addressable for x in jax.tree.leaves(state)):
+        from jax.experimental import multihost_utils
+
+        return multihost_utils.process_allgather(state, tiled=True)
+    return jax.device_get(state)
+
+
 def _flat(state: Any) -> dict[str, np.ndarray]:
     # orbax cannot store zero-size arrays (MJX data has many): keep the others by index
-    leaves = jax.tree.leaves(jax.device_get(state))
+    leaves = jax.tree.leaves(_to_host(state))
     return {f"leaf_{i:05d}": np.asarray(x) for i, x in enumerate(leaves) if np.size(x) > 0}
 
 
 def _unflat(flat: dict[str, Any], like: Any) -> Any:
-    leaves, treedef = jax.tree.flatten(jax.device_get(like))
+    leaves, treedef = jax.tree.flatten(_to_host(like))
     out = [flat.get(f"leaf_{i:05d}", x) if np.size(x) > 0 else x for i, x in enumerate(leaves)]
     return jax.tree.unflatten(treedef, out)
 

@@ -30,6 +30,13 @@ def _train_parser(sub) -> None:
         help="physics backend: auto (native MuJoCo on a CPU, MJX-JAX on an accelerator) | jax | native | warp",
     )
     p.add_argument("--threads", type=int, default=None, help="native physics threads (default 0: every available core)")
+    p.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="devices the env batch is sharded over (default 0: every device, of every host under jax.distributed); "
+        "--num-envs must be divisible by it",
+    )
     p.add_argument("--out", default=None, help="run folder (default: runs/ENV_ID-TIMESTAMP)")
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR from its last checkpoint")
     p.add_argument(
@@ -53,6 +60,7 @@ def _cmd_train(args) -> int:
         "num_seeds": args.seeds,
         "impl": args.impl,
         "threads": args.threads,
+        "devices": args.devices,
     }
     flags = {k: v for k, v in flags.items() if v is not None}
     sets = loops.parse_set(args.set)
@@ -140,6 +148,37 @@ def _cmd_list(args) -> int:
     return 0
 
 
+def init_distributed() -> bool:
+    """Join a multi-host JAX job when the environment describes one; returns whether it did.
+
+    ``MJXRL_COORDINATOR`` (``host:port`` of process 0) with ``MJXRL_NUM_PROCESSES`` and
+    ``MJXRL_PROCESS_ID``, or JAX's own ``JAX_COORDINATOR_ADDRESS`` (the rest detected by
+    JAX, e.g. under SLURM or Open MPI). Must run before anything touches a device, so
+    ``main`` calls it first; a second call is a no-op.
+    """
+    import os
+
+    import jax
+
+    if jax.distributed.is_initialized():
+        return True
+    coordinator = os.environ.get("MJXRL_COORDINATOR")
+    if coordinator:
+        try:
+            num, pid = int(os.environ["MJXRL_NUM_PROCESSES"]), int(os.environ["MJXRL_PROCESS_ID"])
+        except (KeyError, ValueError) as exc:
+            raise ValueError(
+                "MJXRL_COORDINATOR is set: also set MJXRL_NUM_PROCESSES (hosts in the job) and "
+                "MJXRL_PROCESS_ID (this host's index, 0 on the coordinator) to integers"
+            ) from exc
+        jax.distributed.initialize(coordinator_address=coordinator, num_processes=num, process_id=pid)
+        return True
+    if os.environ.get("JAX_COORDINATOR_ADDRESS"):
+        jax.distributed.initialize()
+        return True
+    return False
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mjxrl`` command."""
     parser = argparse.ArgumentParser(prog="mjxrl", description="Accelerator-native robot learning on MuJoCo MJX.")
@@ -153,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
     _demos_parser(sub)
     args = parser.parse_args(argv)
     try:
+        if args.command in ("train", "eval"):
+            init_distributed()
         return {"train": _cmd_train, "eval": _cmd_eval, "list": _cmd_list, "demos": _cmd_demos}[args.command](args)
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"mjxrl: error: {exc}", file=sys.stderr)

@@ -5,6 +5,15 @@ A chunk is ``lax.scan`` over K iterations; each iteration rolls the batched env 
 one program by ``vmap`` over a leading seed axis of the whole :class:`TrainState`.
 Between chunks the outer loop logs (progress line, ``metrics.csv``, TensorBoard),
 checkpoints the whole state and evaluates.
+
+Several devices (``train.devices``): the chunk is one ``jax.jit`` program over a
+``Mesh`` of the devices with one axis, :data:`ENV_AXIS`. Every per-env leaf of the state
+(env states, policy carry: the ``num_envs`` axis, axis 1 under a seed axis) is sharded
+over it, the learner state, keys and counters are replicated, and XLA inserts the
+collectives (gradient and statistics all-reduces, the minibatch shuffle's exchange).
+The program's semantics are those of one device, so results agree with a one-device run
+up to float reduction order, and a checkpoint (host arrays) restores on any device count.
+One device is the same path with a one-device mesh.
 """
 
 from __future__ import annotations
@@ -28,6 +37,7 @@ from mjxrl import config as config_lib
 from mjxrl.algos import ppo
 
 SEED_AXIS = "seed"
+ENV_AXIS = "envs"  # mesh axis the env batch is sharded over
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +58,7 @@ class TrainConfig:
     eval_at_end: bool = True
     impl: str = "auto"
     threads: int = 0
+    devices: int = 0  # devices the env batch is sharded over (all hosts'); 0 = every device (1 for native physics)
 
     def validate(self) -> None:
         """Raise ``ValueError`` on values that cannot work."""
@@ -56,8 +67,10 @@ class TrainConfig:
         for name in ("num_envs", "total_steps", "num_seeds", "action_repeat", "checkpoint_every_chunks", "eval_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        if self.iterations_per_chunk < 0 or self.eval_every_chunks < 0 or self.threads < 0:
-            raise ValueError("train.iterations_per_chunk, train.eval_every_chunks and train.threads must be >= 0")
+        if self.iterations_per_chunk < 0 or self.eval_every_chunks < 0 or self.threads < 0 or self.devices < 0:
+            raise ValueError(
+                "train.iterations_per_chunk, train.eval_every_chunks, train.threads and train.devices must be >= 0"
+            )
 
 
 ALGOS = {"ppo": ppo.PPOConfig}
@@ -147,6 +160,29 @@ class Setup:
     iterations_per_chunk: int
     steps_per_iteration: int
     total_iterations: int
+    mesh: jax.sharding.Mesh
+
+
+def make_mesh(devices: int, num_envs: int) -> jax.sharding.Mesh:
+    """A one-axis (:data:`ENV_AXIS`) mesh of the first ``devices`` devices (0: all of them).
+
+    Raises:
+      ValueError: more devices asked for than exist, or ``num_envs`` does not split
+        evenly over them (each message names the fix).
+    """
+    available = jax.devices()  # every host's devices once jax.distributed is initialised
+    n = devices or len(available)
+    if n > len(available):
+        raise ValueError(
+            f"train.devices = {devices} but only {len(available)} {available[0].platform} device(s) exist; "
+            f"use --devices {len(available)} (or 0 for all of them)"
+        )
+    if num_envs % n:
+        raise ValueError(
+            f"train.num_envs = {num_envs} must be divisible by the {n} devices it is sharded over; "
+            f"use --num-envs {max(n, num_envs // n * n)} or a --devices that divides {num_envs}"
+        )
+    return jax.sharding.Mesh(np.asarray(available[:n]), (ENV_AXIS,))
 
 
 def build(config: ExperimentConfig) -> Setup:
@@ -167,8 +203,13 @@ def build(config: ExperimentConfig) -> Setup:
     k = min(k, total_iters)
     if pc.lr_schedule == "linear" and pc.schedule_updates == 0:
         config = dataclasses.replace(config, ppo=dataclasses.replace(pc, schedule_updates=total_iters))
+    # Native physics is one host callback over the whole batch, which XLA runs on the
+    # first device (gathering the batch there), so "every device" means one for it; an
+    # explicit count still works (the policy and the update are sharded; tests use it).
+    devices = 1 if tc.devices == 0 and env.physics.impl == "native" else tc.devices
+    mesh = make_mesh(devices, tc.num_envs)
     vec = wrappers.VecEnv(env, tc.num_envs)
-    return Setup(config, env, vec, num_unrolls, k, per_iter, total_iters)
+    return Setup(config, env, vec, num_unrolls, k, per_iter, total_iters, mesh)
 
 
 def init_state(setup: Setup, seed: int | jax.Array) -> TrainState:
@@ -253,13 +294,34 @@ def _combine(chunk_metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
     return out
 
 
+def _split_axis(setup: Setup, axis: int, size: int) -> Callable[[Any], Any] | None:
+    """A sharding constraint splitting ``axis`` (of ``size``) of every leaf over the mesh.
+
+    ``None`` on one device, or when ``size`` does not divide evenly (then XLA picks the
+    layout: same values, less parallel work).
+    """
+    n = setup.mesh.size
+    if n == 1 or size % n:
+        return None
+    sharding = jax.sharding.NamedSharding(setup.mesh, jax.sharding.PartitionSpec(*(None,) * axis, ENV_AXIS))
+    return lambda tree: jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding), tree)
+
+
 def make_chunk_fn(setup: Setup, axis_names: tuple[str, ...] = ()) -> Callable[[TrainState], tuple[TrainState, dict]]:
     """A pure function running ``iterations_per_chunk`` (rollout -> update) iterations."""
     pc = setup.config.ppo
+    # On several devices, keep the update's batch work split like the rollout's: the
+    # [U*N, T] batch by sequence (one exchange per iteration, as its order is unroll-major)
+    # and each minibatch by sequence (local gradients, all-reduced by XLA). Inside the seed
+    # vmap the constraints apply per seed (vmap adds the unsplit seed axis).
+    split_batch = _split_axis(setup, 0, pc.num_sequences)
+    split_minibatches = _split_axis(setup, 1, pc.batch_size)
 
     def iteration(ts: TrainState, _):
         batch, ts, stats = _rollout(setup, ts, axis_names)
-        learner, metrics = ppo.update(ts.learner, batch, pc, setup.env.action_size)
+        if split_batch is not None:
+            batch = split_batch(batch)
+        learner, metrics = ppo.update(ts.learner, batch, pc, setup.env.action_size, split_minibatches)
         metrics.update(_summarise(stats))
         return ts.replace(learner=learner, iteration=ts.iteration + 1), metrics
 
@@ -270,21 +332,63 @@ def make_chunk_fn(setup: Setup, axis_names: tuple[str, ...] = ()) -> Callable[[T
     return chunk
 
 
-def compile_chunk(setup: Setup, num_seeds: int):
-    """The jitted chunk, vmapped over seeds when ``num_seeds > 1`` (state donated)."""
-    if num_seeds == 1:
-        return jax.jit(make_chunk_fn(setup), donate_argnums=0)
-    fn = jax.vmap(make_chunk_fn(setup, (SEED_AXIS,)), axis_name=SEED_AXIS)
-    return jax.jit(fn, donate_argnums=0)
+def state_shardings(setup: Setup, like: TrainState) -> TrainState:
+    """Where each leaf of a training state lives on ``setup.mesh`` (a pytree like ``like``).
+
+    Leaves of the env state and the policy carry with a ``num_envs`` axis (axis 0, or 1
+    under a seed axis) are split over :data:`ENV_AXIS`; everything else (learner, keys,
+    counters, and env leaves shared by the batch) is replicated. ``like`` may hold
+    ``jax.ShapeDtypeStruct``s.
+    """
+    tc = setup.config.train
+    env_axis = 0 if tc.num_seeds == 1 else 1
+    replicated = jax.sharding.NamedSharding(setup.mesh, jax.sharding.PartitionSpec())
+    split = jax.sharding.NamedSharding(setup.mesh, jax.sharding.PartitionSpec(*(None,) * env_axis, ENV_AXIS))
+
+    def per_env(x):
+        return split if x.ndim > env_axis and x.shape[env_axis] == tc.num_envs else replicated
+
+    rep = lambda tree: jax.tree.map(lambda _: replicated, tree)  # noqa: E731
+    return TrainState(
+        learner=rep(like.learner),
+        env_state=jax.tree.map(per_env, like.env_state),
+        carry=jax.tree.map(per_env, like.carry),
+        key=replicated,
+        iteration=replicated,
+    )
+
+
+def compile_chunk(setup: Setup, num_seeds: int, like: TrainState | None = None):
+    """The jitted chunk over ``setup.mesh``, vmapped over seeds when ``num_seeds > 1`` (state donated).
+
+    The state keeps the layout of :func:`state_shardings` from call to call; metrics
+    come back replicated. ``like``: a state of the right shapes (saves tracing a reset).
+    """
+    fn = make_chunk_fn(setup) if num_seeds == 1 else jax.vmap(make_chunk_fn(setup, (SEED_AXIS,)), axis_name=SEED_AXIS)
+    shardings = state_shardings(setup, like if like is not None else jax.eval_shape(_init_fn(setup)))
+    replicated = jax.sharding.NamedSharding(setup.mesh, jax.sharding.PartitionSpec())
+    return jax.jit(fn, in_shardings=(shardings,), out_shardings=(shardings, replicated), donate_argnums=0)
+
+
+def _init_fn(setup: Setup) -> Callable[[], TrainState]:
+    tc = setup.config.train
+    if tc.num_seeds == 1:
+        return lambda: init_state(setup, tc.seed)
+    return lambda: jax.vmap(lambda s: init_state(setup, s))(jnp.arange(tc.seed, tc.seed + tc.num_seeds))
 
 
 def init_states(setup: Setup) -> TrainState:
-    """Initial state for every seed (leading seed axis when ``num_seeds > 1``)."""
-    tc = setup.config.train
-    if tc.num_seeds == 1:
-        return jax.jit(lambda: init_state(setup, tc.seed))()
-    seeds = jnp.arange(tc.seed, tc.seed + tc.num_seeds)
-    return jax.jit(jax.vmap(lambda s: init_state(setup, s)))(seeds)
+    """Initial state for every seed (leading seed axis when ``num_seeds > 1``), laid out on the mesh."""
+    fn = _init_fn(setup)
+    return jax.jit(fn, out_shardings=state_shardings(setup, jax.eval_shape(fn)))()
+
+
+def place(setup: Setup, state: TrainState) -> TrainState:
+    """A copy of ``state`` (e.g. host arrays from a checkpoint) in the layout of :func:`state_shardings`.
+
+    Always a copy, so that the chunk's buffer donation never invalidates ``state``.
+    """
+    return jax.device_put(state, state_shardings(setup, state), may_alias=False)
 
 
 # --- evaluation -------------------------------------------------------------------
@@ -365,12 +469,13 @@ def train(
         checkpoint.write_json(out / "config.json", setup.config.to_json())
         if resume:
             state, meta = checkpoint.restore(out / "checkpoints", state)
+            state = place(setup, state)
             start_iter = int(meta["iteration"])
         logger = logs.RunLogger(out, keep_until_iteration=start_iter if resume else 0)
     elif resume:
         raise ValueError("resume needs out_dir (the run folder)")
 
-    chunk = compile_chunk(setup, tc.num_seeds)
+    chunk = compile_chunk(setup, tc.num_seeds, like=state)
     history: list[dict[str, Any]] = []
     k = setup.iterations_per_chunk
     iteration = start_iter
@@ -379,7 +484,7 @@ def train(
     if verbose:
         print(
             f"mjxrl: {tc.env_id} | {tc.num_seeds} seed(s) x {tc.num_envs} envs | {setup.steps_per_iteration:,} "
-            f"steps/iteration, {k} iterations/chunk | device {jax.devices()[0].platform} | "
+            f"steps/iteration, {k} iterations/chunk | {setup.mesh.size} {jax.devices()[0].platform} device(s) | "
             f"impl {setup.env.physics.impl}",
             file=sys.stderr,
             flush=True,
@@ -468,4 +573,4 @@ def load_run(run_dir: str | pathlib.Path) -> tuple[Setup, TrainState]:
     config = ExperimentConfig.from_json(json.loads(cfg_path.read_text()))
     setup = build(config)
     state, _ = checkpoint.restore(run_dir / "checkpoints", init_states(setup))
-    return setup, state
+    return setup, place(setup, state)

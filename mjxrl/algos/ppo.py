@@ -18,7 +18,7 @@ sequences.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Literal
+from typing import Any, Callable, Literal
 
 import jax
 import jax.numpy as jnp
@@ -293,9 +293,19 @@ def _loss(params, state, config, action_size, batch, adv, targets, old_value, ol
 
 
 def update(
-    state: PPOState, batch: Transition, config: PPOConfig, action_size: int
+    state: PPOState,
+    batch: Transition,
+    config: PPOConfig,
+    action_size: int,
+    shard_minibatches: Callable[[Any], Any] | None = None,
 ) -> tuple[PPOState, dict[str, jax.Array]]:
-    """One PPO update (``num_updates_per_batch`` epochs of minibatch steps) on a batch."""
+    """One PPO update (``num_updates_per_batch`` epochs of minibatch steps) on a batch.
+
+    ``shard_minibatches`` (optional, value-preserving): applied to each epoch's shuffled
+    minibatches (leading axes ``[num_minibatches, batch_size]``); a caller running on
+    several devices passes a sharding constraint on axis 1 so that each device computes
+    the gradient of its part of every minibatch and the compiler averages them.
+    """
     if config.normalize_observations:
         stats_obs = {k: batch.obs[k] for k in state.normalizer.mean}
         state = state.replace(normalizer=running_statistics.update(state.normalizer, stats_obs))
@@ -324,6 +334,8 @@ def update(
     def epoch(carry, key):
         perm = jax.random.permutation(key, n_seq)
         shuffled = jax.tree.map(lambda x: x[perm].reshape((config.num_minibatches, -1) + x.shape[1:]), data)
+        if shard_minibatches is not None:
+            shuffled = shard_minibatches(shuffled)
         return jax.lax.scan(minibatch_step, carry, shuffled)
 
     key, sub = jax.random.split(state.key)
