@@ -1,4 +1,4 @@
-"""Wrappers: action repeat on one env; vmap + auto-reset + episode statistics on a batch.
+"""Wrappers: action repeat and camera pixels on one env; vmap + auto-reset + episode statistics on a batch.
 
 Auto-reset keeps the pre-reset observation in ``final_obs`` so that truncated steps
 bootstrap from the true next state. Resets are real resets (fresh keys), computed only
@@ -10,10 +10,14 @@ reward, and counted in ``stats.nan_reset`` instead of poisoning the batch.
 
 from __future__ import annotations
 
+import functools
+from typing import Any, Callable
+
 import jax
 import jax.numpy as jnp
+from flax import struct
 
-from mjxrl import core, physics
+from mjxrl import core, physics, render
 
 
 class Wrapper(core.Env):
@@ -76,6 +80,78 @@ class ActionRepeat(Wrapper):
         start = state.replace(terminated=jnp.zeros_like(state.terminated), truncated=jnp.zeros_like(state.truncated))
         (out, total), _ = jax.lax.scan(body, (start, jnp.zeros(())), None, length=self.repeat)
         return out.replace(reward=total)
+
+
+@struct.dataclass
+class PixelTask:
+    """An episode's task fields plus the appearance its frames are rendered with."""
+
+    inner: Any
+    appearance: render.Appearance
+
+    def __getattr__(self, name):  # ``state.task.goal`` keeps working under the wrapper
+        if name in ("inner", "appearance"):
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+
+class Pixels(Wrapper):
+    """Camera images as ``obs["pixels"]``: uint8[H, W, 3 * frame_stack], oldest frame first.
+
+    Frames come from :mod:`mjxrl.render` (pure JAX, every physics backend) after every
+    control step; the env's own observations stay in the dict (a policy that should see
+    only pixels and proprioception picks its keys). With ``randomise`` (or a custom
+    ``randomiser(scene, key) -> Appearance``) each episode draws its colours, lights and
+    camera pose at reset, kept in ``state.task.appearance``; the env's own randomness is
+    unchanged (the appearance key is folded from the reset key).
+
+    Args:
+      env: the env to observe (wrap outside :class:`ActionRepeat`: one frame per agent step).
+      camera: camera name or index in the env's model.
+      height, width: image size.
+      frame_stack: frames per observation (>= 1); a reset fills the stack with its first frame.
+      randomise: per-episode appearance ranges (:class:`mjxrl.render.RandomiseConfig`).
+      randomiser: replaces the default draw from ``randomise``.
+      **scene_options: forwarded to :func:`mjxrl.render.make_scene` (``hidden_geoms``, ``shadows``, ...).
+    """
+
+    def __init__(self, env: core.Env, camera: str | int, height: int = 64, width: int = 64, frame_stack: int = 1,
+                 randomise: render.RandomiseConfig | None = None,
+                 randomiser: Callable[[render.Scene, jax.Array], render.Appearance] | None = None, **scene_options):
+        super().__init__(env)
+        if frame_stack < 1:
+            raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
+        self.scene = render.make_scene(env.physics.mj_model, camera, height, width, **scene_options)
+        self.frame_stack = frame_stack
+        if randomiser is None and randomise is not None:
+            randomiser = functools.partial(_default_randomiser, config=randomise)
+        self.randomiser = randomiser
+
+    def _frame(self, state: core.EnvState, appearance) -> jax.Array:
+        return render.render_data(self.scene, state.data, appearance).rgb
+
+    def reset(self, key: jax.Array) -> core.EnvState:
+        state = self.env.reset(key)
+        appearance = None
+        if self.randomiser is not None:
+            appearance = self.randomiser(self.scene, jax.random.fold_in(key, 0x70697865))
+            state = state.replace(task=PixelTask(state.task, appearance))
+        frame = self._frame(state, appearance)
+        return state.replace(obs=dict(state.obs, pixels=jnp.tile(frame, (1, 1, self.frame_stack))))
+
+    def step(self, state: core.EnvState, action: jax.Array) -> core.EnvState:
+        inner_obs = {k: v for k, v in state.obs.items() if k != "pixels"}
+        appearance = state.task.appearance if self.randomiser is not None else None
+        inner = state.replace(obs=inner_obs, task=state.task.inner if self.randomiser is not None else state.task)
+        new = self.env.step(inner, action)
+        if self.randomiser is not None:
+            new = new.replace(task=PixelTask(new.task, appearance))
+        stack = jnp.concatenate([state.obs["pixels"][..., 3:], self._frame(new, appearance)], axis=-1)
+        return new.replace(obs=dict(new.obs, pixels=stack))
+
+
+def _default_randomiser(scene: render.Scene, key: jax.Array, config: render.RandomiseConfig) -> render.Appearance:
+    return render.randomise(scene, key, config)
 
 
 def _where(mask: jax.Array, a, b):
