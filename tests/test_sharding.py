@@ -3,7 +3,9 @@
 XLA fixes the number of CPU devices when JAX initialises, and this pytest process
 already has one, so every multi-device check runs in one subprocess (this file run as
 a script) with 4 fake CPU devices (``--xla_force_host_platform_device_count=4``); it
-writes what it measured to a folder and the test compares. The default test uses
+writes what it measured to a folder and the test compares. The whole loop
+(``loops.train`` with logging and resume) is the same code on any mesh; its
+one-device runs are tested in ``test_resume.py``. The default test uses
 native physics (compiles in seconds; its host callback gathers the batch to one device,
 while the policy, the update and the state stay sharded); the ``slow`` one repeats it on
 MJX-JAX, where the physics state is sharded too (the accelerator path).
@@ -14,7 +16,6 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import shutil
 import subprocess
 import sys
 
@@ -36,11 +37,12 @@ def _save(path: pathlib.Path, **trees) -> None:
 
 
 def _multi_device_checks(impl: str, out: pathlib.Path) -> None:
-    """Runs in the subprocess: train on 4, 2 and 1 devices, move a checkpoint, write results.
+    """Runs in the subprocess: train on 4 devices (with a seed axis) and on 1, move a checkpoint.
 
-    Every compile costs seconds on a 2-core CI machine (native-physics programs are never
-    cache hits: their callbacks differ), so the reference runs reuse one compiled chunk
-    per layout and start from one initial state placed on each mesh.
+    Every compile costs about ten seconds on a 2-core CI machine, so there are three:
+    one device (init and chunk) and 2 seeds on 4 devices, both seeds starting from the
+    one-device start (placed on the mesh, no second init), so that each must match the
+    one-device run.
     """
     import jax
 
@@ -48,7 +50,7 @@ def _multi_device_checks(impl: str, out: pathlib.Path) -> None:
     from mjxrl import checkpoint, loops
 
     assert jax.device_count() == DEVICES, jax.devices()
-    # 8 envs: 2 per device; iterations of 160 steps, one per chunk (a checkpoint after each)
+    # 8 envs: 2 per device; iterations of 160 steps, one per chunk
     base = {**SMALL_TRAIN, "impl": impl, "iterations_per_chunk": 1, "total_steps": 320}
 
     def cfg(**train):
@@ -66,37 +68,33 @@ def _multi_device_checks(impl: str, out: pathlib.Path) -> None:
         "err_divisible": error(devices=4, num_envs=2),
         "default_devices": loops.build(cfg()).mesh.size,
     }
-    # the whole loop on 4 devices for one chunk: train, log, checkpoint the sharded state
-    four = loops.train(cfg(devices=DEVICES), out_dir=out / "four", verbose=False, stop_after_chunks=1)
-    sharding = four.state.env_state.obs["state"].sharding
-    res["env_spec"] = list(sharding.spec)
-    res["env_devices"] = len(sharding.device_set)
-    res["params_replicated"] = all(x.sharding.is_fully_replicated for x in jax.tree.leaves(four.state.learner))
-    # one device from the same start: iterations 1 and 2
-    setup1 = loops.build(cfg(devices=1))
     host = lambda tree: jax.tree.map(np.asarray, tree)  # noqa: E731 (device_get keeps some leaves on device)
+    seed_axis = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
+    # one device: iterations 1 and 2
+    setup1 = loops.build(cfg(devices=1))
     start = host(loops.init_states(setup1))
     chunk1 = loops.compile_chunk(setup1, 1, start)
     one1, m_one1 = chunk1(loops.place(setup1, start))
     one1_host = host(one1)
     one2, m_one2 = chunk1(one1)
-    # the 4-device checkpoint restored on one device, then continued there
-    restored, meta = checkpoint.restore(out / "four" / "checkpoints", start)
-    res["restored_iteration"] = meta["iteration"]
-    on_one = loops.place(setup1, restored)
+    # 4 devices, 2 seeds (two copies of the start): envs sharded on axis 1, the learner replicated
+    setup4 = loops.build(cfg(devices=DEVICES, num_seeds=2))
+    four0 = loops.place(setup4, jax.tree.map(lambda x: np.stack([x, x]), start))
+    four1, m_four1 = loops.compile_chunk(setup4, 2, four0)(four0)
+    sharding = four1.env_state.obs["state"].sharding
+    res["env_spec"] = list(sharding.spec)
+    res["env_devices"] = len(sharding.device_set)
+    res["params_replicated"] = all(x.sharding.is_fully_replicated for x in jax.tree.leaves(four1.learner))
+    # the sharded state checkpointed, restored on one device (seed 0) and continued there
+    checkpoint.save(out / "ckpt", 1, four1, {"iteration": 1})
+    restored, _ = checkpoint.restore(out / "ckpt", host(four1))
+    on_one = loops.place(setup1, seed_axis(restored, 0))
     res["restored_devices"] = len(on_one.env_state.obs["state"].sharding.device_set)
     on_one2, m_on_one2 = chunk1(on_one)
-    # seeds on 2 devices: two copies of the start under a seed axis, envs split on axis 1
-    setup_s = loops.build(cfg(devices=2, num_seeds=2))
-    seeds = loops.place(setup_s, jax.tree.map(lambda x: np.stack([x, x]), start))
-    seeds1, m_seeds1 = loops.compile_chunk(setup_s, 2, seeds)(seeds)
-    res["seed_env_spec"] = list(seeds1.env_state.obs["state"].sharding.spec)
-    res["seed_env_devices"] = len(seeds1.env_state.obs["state"].sharding.device_set)
-    res["metrics"] = {"four1": four.metrics[0], "one1": m_one1, "one2": m_one2, "on_one2": m_on_one2,
-                      "seed0": jax.tree.map(lambda x: x[0], m_seeds1), "seed1": jax.tree.map(lambda x: x[1], m_seeds1)}
-    res["metrics"] = jax.tree.map(float, res["metrics"])
-    _save(out / "states.npz", four1=four.state, one1=one1_host, restored=restored, one2=one2, on_one2=on_one2,
-          seed0=jax.tree.map(lambda x: x[0], seeds1), seed1=jax.tree.map(lambda x: x[1], seeds1))
+    res["metrics"] = jax.tree.map(float, {"one1": m_one1, "one2": m_one2, "on_one2": m_on_one2,
+                                          "four1_seed0": seed_axis(m_four1, 0), "four1_seed1": seed_axis(m_four1, 1)})
+    _save(out / "states.npz", four1=four1, restored=restored, one1=one1_host, one2=one2, on_one2=on_one2,
+          four1_seed0=seed_axis(four1, 0), four1_seed1=seed_axis(four1, 1))
     (out / "result.json").write_text(json.dumps(res))
 
 
@@ -136,22 +134,21 @@ def _close(a: list[np.ndarray], b: list[np.ndarray], what: str, rtol: float = 1e
 def _check(res: dict, states: dict[str, list[np.ndarray]]) -> None:
     assert "only 4 cpu device(s) exist; use --devices 4" in res["err_too_many"], res["err_too_many"]
     assert "num_envs = 2 must be divisible by the 4 devices" in res["err_divisible"], res["err_divisible"]
-    assert res["env_spec"] == ["envs"] and res["env_devices"] == DEVICES
+    assert res["default_devices"] == 1, "native physics: devices=0 means one device"
+    assert res["env_spec"] == [None, "envs"] and res["env_devices"] == DEVICES
     assert res["params_replicated"]
-    assert res["seed_env_spec"] == [None, "envs"] and res["seed_env_devices"] == 2
-    assert res["restored_iteration"] == 1 and res["restored_devices"] == 1
-    # the checkpoint written on 4 devices restores exactly on 1
+    assert res["restored_devices"] == 1
+    # the checkpoint written on 4 devices restores exactly
     for x, y in zip(states["four1"], states["restored"]):
         np.testing.assert_array_equal(x, y)
-    # (a) 4 devices = 1 device with the same global batch (up to float reduction order)
-    _close(states["four1"], states["one1"], "4 devices vs 1, iteration 1")
+    # (a) each seed on 4 devices = the 1-device run with the same global batch (up to float
+    # reduction order; the seed vmap's tolerance as in test_resume)
+    for seed in (0, 1):
+        _close(states[f"four1_seed{seed}"], states["one1"], f"seed {seed} on 4 devices vs 1", rtol=2e-4, atol=2e-5)
     # (b) continuing the 4-device checkpoint on 1 device = never having left 1 device
-    _close(states["on_one2"], states["one2"], "resumed on 1 vs 1 throughout, iteration 2")
-    # seeds x devices: each seed of a 2-seed run on 2 devices = the 1-device run
-    _close(states["seed0"], states["one1"], "seed 0 on 2 devices vs 1", rtol=2e-4, atol=2e-5)
-    _close(states["seed1"], states["one1"], "seed 1 on 2 devices vs 1", rtol=2e-4, atol=2e-5)
+    _close(states["on_one2"], states["one2"], "resumed on 1 vs 1 throughout, iteration 2", rtol=2e-4, atol=2e-5)
     m = res["metrics"]
-    for name, ref in (("four1", "one1"), ("on_one2", "one2"), ("seed0", "one1"), ("seed1", "one1")):
+    for name, ref in (("four1_seed0", "one1"), ("four1_seed1", "one1"), ("on_one2", "one2")):
         for k in ("policy_loss", "value_loss", "entropy", "kl", "grad_norm", "nan_resets"):
             np.testing.assert_allclose(m[name][k], m[ref][k], rtol=1e-3, atol=1e-6, err_msg=f"{name} vs {ref}: {k}")
 
