@@ -204,7 +204,8 @@ def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, itera
 
 
 def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], anchor: bool, ppo_chunks: int,
-        anchor_evals: int, raw_steps: int, out: str | None = None, impl: str = "jax") -> list[dict[str, Any]]:
+        anchor_evals: int, raw_steps: int, out: str | None = None, impl: str = "jax",
+        anchor_precision: str = "default") -> list[dict[str, Any]]:
     """Measure every row (PPO rows first); anchor and ours side by side per env count.
 
     With ``out``, the JSON is rewritten after every row so a run cut short keeps what it measured.
@@ -237,9 +238,13 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
         if anchor:
             per_update = ppo_cfg["batch_size"] * ppo_cfg["num_minibatches"] * ppo_cfg["unroll_length"]
             steps = per_update * (anchor_evals - 1) * 2
-            ref = anchor_mod.anchor_ppo_rate(
-                n, steps, dict(to_brax(ppo_cfg, n), num_evals=anchor_evals, num_eval_envs=32, num_resets_per_eval=0)
-            )
+            # the anchor runs at JAX's default matmul precision, as Brax users get it (importing
+            # mjxrl sets "highest" process-wide); --anchor-precision highest matches ours instead
+            with jax.default_matmul_precision(anchor_precision):
+                ref = anchor_mod.anchor_ppo_rate(
+                    n, steps, dict(to_brax(ppo_cfg, n), num_evals=anchor_evals, num_eval_envs=32, num_resets_per_eval=0)
+                )
+            ref["matmul_precision"] = anchor_precision
             ref = {k: v for k, v in ref.items() if k != "curve"} | {"curve": ref.get("curve")}
         emit(_row(base, "ppo_train", n, ours, ref, ppo_cfg))
     for n in raw_envs:
@@ -287,6 +292,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--playground-config", dest="cpu_config", action="store_false",
                    help="Playground's own (GPU-sized) PPO config on both sides, also on a CPU")
     p.add_argument("--no-anchor", action="store_true", help="skip the Playground/Brax side")
+    p.add_argument("--anchor-precision", default="default", choices=["default", "high", "highest"],
+                   help="matmul precision of the anchor's process-wide default (Brax's own: default)")
     p.add_argument("--impl", default="jax", help="mjxrl physics backend for our side: jax | native | auto")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override (both sides)")
     args = p.parse_args(argv)
@@ -294,12 +301,15 @@ def main(argv: list[str] | None = None) -> None:
     ppo_cfg = dict(CPU_PPO if cpu_config else PLAYGROUND_PPO)
     for kv in args.set:
         k, v = kv.split("=", 1)
-        ppo_cfg[k] = json.loads(v)
+        try:
+            ppo_cfg[k] = json.loads(v)
+        except json.JSONDecodeError:  # a bare string such as matmul_precision=high
+            ppo_cfg[k] = v
     ints = lambda s: [int(x) for x in s.split(",") if x]  # noqa: E731
     print(f"device: {device_name()} | ppo config: {'cpu-sized' if cpu_config else 'playground'}")
     print(f"{'kind':10s} {'envs':>7}  {'ours steps/s':>12}  {'anchor':>12}  {'ratio':>7}")
     rows = run(ints(args.raw_envs), ints(args.ppo_envs), ppo_cfg, not args.no_anchor, args.ppo_chunks, args.anchor_evals,
-               args.raw_steps, args.out, args.impl)
+               args.raw_steps, args.out, args.impl, args.anchor_precision)
     _write(args.out, rows)
     print(f"wrote {args.out}")
 

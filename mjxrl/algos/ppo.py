@@ -68,6 +68,10 @@ class PPOConfig:
     action_squash: Literal["tanh", "clip"] = "tanh"
     policy_obs_key: str = "state"
     value_obs_key: str = "state"
+    # matmul precision of the learner's networks (acting and updating): "highest" is float32;
+    # "high" lets GPUs use TF32 tensor cores (about 3x faster matmuls, 10-bit mantissa inputs),
+    # "default" is the platform's default (bf16 passes on TPU). Physics is not affected.
+    matmul_precision: Literal["highest", "high", "default"] = "highest"
 
     @property
     def num_sequences(self) -> int:
@@ -86,6 +90,8 @@ class PPOConfig:
         if self.learning_rate <= 0:
             raise ValueError(f"ppo.learning_rate must be > 0, got {self.learning_rate}")
         nets.activation(self.activation)
+        if self.matmul_precision not in ("highest", "high", "default"):
+            raise ValueError(f"ppo.matmul_precision must be one of highest, high, default; got {self.matmul_precision!r}")
 
 
 @struct.dataclass
@@ -217,7 +223,8 @@ def act(
     """
     if reset is None:
         reset = jnp.zeros(obs[config.policy_obs_key].shape[:-1], bool)
-    carry, (mean, std) = _policy_step(state.params["policy"], state, config, action_size, carry, obs, reset)
+    with jax.default_matmul_precision(config.matmul_precision):
+        carry, (mean, std) = _policy_step(state.params["policy"], state, config, action_size, carry, obs, reset)
     raw = mean if deterministic else mean + std * jax.random.normal(key, mean.shape)
     return nets.squash(raw, config.action_squash), ActOutput(raw, nets.gaussian_log_prob(raw, mean, std)), carry
 
@@ -306,6 +313,11 @@ def update(
     several devices passes a sharding constraint on axis 1 so that each device computes
     the gradient of its part of every minibatch and the compiler averages them.
     """
+    with jax.default_matmul_precision(config.matmul_precision):
+        return _update(state, batch, config, action_size, shard_minibatches)
+
+
+def _update(state, batch, config, action_size, shard_minibatches):
     if config.normalize_observations:
         stats_obs = {k: batch.obs[k] for k in state.normalizer.mean}
         state = state.replace(normalizer=running_statistics.update(state.normalizer, stats_obs))
