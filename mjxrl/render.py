@@ -20,7 +20,7 @@ local frame. What is rendered:
 
 Only front faces are hit (as MuJoCo's rasteriser with back-face culling): a camera
 inside a geom sees through it. Specular light, reflections, fog and skyboxes are not
-rendered (the background is a constant colour).
+rendered (the background is a constant colour: the skybox texture's mean).
 
 Throughput: every primary ray of a frame shares the camera origin, so each geom's
 local ray origin is one vector per frame and the per-ray work is a 3x3 rotation plus a
@@ -175,6 +175,16 @@ def _texture_atlas(m: mujoco.MjModel, tex_ids: Sequence[int]) -> np.ndarray:
     return atlas
 
 
+def _background(m: mujoco.MjModel) -> np.ndarray:
+    """Mean colour of the skybox texture (the ray caster draws no sky), black without one."""
+    for t in range(m.ntex):
+        if int(m.tex_type[t]) == int(mujoco.mjtTexture.mjTEXTURE_SKYBOX):
+            h, w, c = int(m.tex_height[t]), int(m.tex_width[t]), int(m.tex_nchannel[t])
+            img = np.asarray(m.tex_data[m.tex_adr[t]: m.tex_adr[t] + h * w * c], np.float32).reshape(-1, c)
+            return img[:, :3].mean(0) / 255
+    return np.zeros(3, np.float32)
+
+
 def _kdop_directions() -> np.ndarray:
     """The 13 axes of a 26-plane discrete oriented polytope (faces, edges, corners of a cube)."""
     d = [(1, 0, 0), (0, 1, 0), (0, 0, 1), (1, 1, 0), (1, -1, 0), (1, 0, 1), (1, 0, -1), (0, 1, 1), (0, 1, -1),
@@ -253,7 +263,7 @@ def make_scene(
     shadows: bool = False,
     max_mesh_planes: int = 40,
     mesh_candidates: int = 2,
-    background: Sequence[float] = (0.0, 0.0, 0.0),
+    background: Sequence[float] | None = None,
 ) -> Scene:
     """Precompute what rendering ``camera`` of ``mj_model`` needs.
 
@@ -269,7 +279,8 @@ def make_scene(
       mesh_candidates: per ray, only the meshes whose bounding boxes it enters first (this
         many) get the exact proxy test; 0 tests every mesh. A ray that crosses more boxes
         than this before reaching its true hit can miss it (rare: boxes are tight).
-      background: colour where no geom is hit, in [0, 1].
+      background: colour where no geom is hit, in [0, 1] (default: the mean colour of the
+        model's skybox texture, black without one).
     """
     if height < 1 or width < 1:
         raise ValueError(f"image size must be positive, got {height}x{width}")
@@ -319,7 +330,7 @@ def make_scene(
         light_diffuse=np.asarray([m.light_diffuse[i] for i in active], np.float32).reshape(-1, 3),
         light_shadow=np.asarray([bool(m.light_castshadow[i]) for i in active], bool),
         ambient=ambient, headlight_diffuse=np.asarray(hl.diffuse, np.float32) * bool(hl.active),
-        background=np.asarray(background, np.float32), far=float(m.vis.map.zfar * m.stat.extent), shadows=shadows,
+        background=_background(m) if background is None else np.asarray(background, np.float32), far=float(m.vis.map.zfar * m.stat.extent), shadows=shadows,
     )
 
 
