@@ -500,6 +500,17 @@ def _box_entry(o, d, centre, half):
     return jnp.where(near <= far, near, _INF)
 
 
+def _smallest(x: jax.Array, k: int) -> jax.Array:
+    """Indices of the k smallest entries of the last axis, by k masked argmins (k is small:
+    cheaper and more predictable than a sort-based top-k on an accelerator)."""
+    out = []
+    for _ in range(k):
+        i = jnp.argmin(x, -1)
+        out.append(i)
+        x = jnp.where(jax.nn.one_hot(i, x.shape[-1], dtype=bool), _INF, x)
+    return jnp.stack(out, -1)
+
+
 def _hit_meshes(grp: _Group, o, d, ids):
     """Mesh proxies: o, d [R, n, 3] local; returns t and geom positions [R, c] (c = candidates or n)."""
     box = jnp.asarray(grp.box)
@@ -508,7 +519,7 @@ def _hit_meshes(grp: _Group, o, d, ids):
         t = _hit_polytope(o, d, planes)
         return jnp.where(jnp.isfinite(_box_entry(o, d, box[None, :, 0], box[None, :, 1])), t, _INF), ids
     entry = _box_entry(o, d, box[None, :, 0], box[None, :, 1])  # [R, n]
-    _, cand = jax.lax.top_k(-entry, grp.candidates)  # [R, c] nearest boxes first
+    cand = _smallest(entry, grp.candidates)  # [R, c] nearest boxes first
     take = lambda x: jnp.take_along_axis(x, cand[..., None], 1)  # noqa: E731
     t = _hit_polytope(take(o), take(d), planes[cand])  # planes [R, c, K, 4]
     t = jnp.where(jnp.isfinite(jnp.take_along_axis(entry, cand, 1)), t, _INF)
