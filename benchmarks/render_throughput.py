@@ -39,7 +39,7 @@ SCENES = ("cheetah", "tabletop")
 def scene_model(name: str) -> tuple[mujoco.MjModel, str]:
     """(model, camera) of a benchmark scene."""
     if name == "cheetah":
-        return core.make("CheetahRun", impl="native").physics.mj_model, "side"
+        return core.make("CheetahRun", impl="auto").physics.mj_model, "side"
     if name == "tabletop":
         return tabletop_model(), "external_camera_0"
     raise ValueError(f"unknown scene {name!r}; valid: {', '.join(SCENES)}")
