@@ -39,7 +39,9 @@ def reference_frames(mj_model, camera: str, height: int, width: int, qpos: np.nd
                                hidden=list(hidden_geoms)))
         np.savez(src, qpos=qpos, meta=np.array(meta), **extra)
         env = dict(os.environ, MUJOCO_GL=gl, PYOPENGL_PLATFORM=gl, JAX_PLATFORMS="cpu")
-        res = subprocess.run([sys.executable, "-m", "mjxrl.render_reference", src, dst], env=env, capture_output=True, text=True, timeout=timeout)
+        # cwd: a folder without the source tree, so that -m finds the installed package
+        res = subprocess.run([sys.executable, "-m", "mjxrl.render_reference", src, dst], env=env, cwd=tmp,
+                             capture_output=True, text=True, timeout=timeout)
         if res.returncode:  # also: no GL context on this machine
             raise RuntimeError(f"native renderer failed (MUJOCO_GL={gl}):\n{res.stderr[-3000:]}")
         with np.load(dst) as f:
