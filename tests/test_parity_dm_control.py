@@ -75,15 +75,24 @@ def _random_states(env, n, rng):
 SUITE_SOLVER = {"solver_iterations": 100, "ls_iterations": 50, "max_contact_points": 0, "max_geom_pairs": 0}
 
 
-@pytest.mark.parametrize("impl", ["native", "jax"])
+# The default-settings cheetah on MJX-JAX is slow-only: CI covers it by the native case
+# (native == dm_control within 0.2) and tests/test_native.py (native == MJX-JAX at defaults).
+_SLOW_ON_JAX = {"cheetah-default"}
+_CASES = [
+    ("cheetah-suite-solver", ("CheetahRun", "cheetah", "run", SUITE_SOLVER, 1e-3, 1e-5)),
+    ("cheetah-default", ("CheetahRun", "cheetah", "run", {}, 0.2, 1e-3)),
+    ("point-mass", ("PointMassEasy", "point_mass", "easy", {}, 1e-5, 1e-5)),
+]
+
+
 @pytest.mark.parametrize(
-    "env_id,domain,task,overrides,obs_tol,rew_tol",
+    "env_id,domain,task,overrides,obs_tol,rew_tol,impl",
     [
-        ("CheetahRun", "cheetah", "run", SUITE_SOLVER, 1e-3, 1e-5),
-        ("CheetahRun", "cheetah", "run", {}, 0.2, 1e-3),
-        ("PointMassEasy", "point_mass", "easy", {}, 1e-5, 1e-5),
+        pytest.param(*case, impl, id=f"{name}-{impl}",
+                     marks=[pytest.mark.slow] if impl == "jax" and name in _SLOW_ON_JAX else [])
+        for name, case in _CASES
+        for impl in ("native", "jax")
     ],
-    ids=["cheetah-suite-solver", "cheetah-default", "point-mass"],
 )
 def test_parity_with_dm_control(env_id, domain, task, overrides, obs_tol, rew_tol, impl):
     env = mjxrl.make(env_id, impl=impl, **overrides)
