@@ -623,6 +623,11 @@ def poses(scene: Scene, data: Any) -> Poses:
     except AttributeError:
         from mujoco import mjx
 
+        if scene.mj_model.nq == 0:  # a static scene (MJX cannot scan a model without dofs): host poses
+            d = mujoco.MjData(scene.mj_model)
+            mujoco.mj_forward(scene.mj_model, d)
+            gx, gm, cx, cm = (jnp.asarray(x, jnp.float32) for x in (d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat))
+            return Poses(gx, gm.reshape(-1, 3, 3), cx[cam], cm.reshape(-1, 3, 3)[cam])
         m = _mjx_model(scene)
         d = mjx.make_data(m).replace(qpos=data.qpos)
         if scene.mj_model.nmocap:
@@ -741,6 +746,7 @@ class WarpRenderer:
         from mujoco import mjx
 
         self.camera_id = camera_id(mj_model, camera)
+        self.far = float(mj_model.vis.map.zfar * mj_model.stat.extent)
         self.model = mjx.put_model(mj_model, impl="warp")
         active = [i == self.camera_id for i in range(mj_model.ncam)]
         self.context = mjx.create_render_context(mj_model, num_worlds, cam_res=(width, height), render_rgb=True,
@@ -752,5 +758,6 @@ class WarpRenderer:
 
         rgb, depth, _ = mjx.render(self.model, data, self.context)
         rgb = mjx.get_rgb(self.context, self.camera_id, rgb)
-        depth = mjx.get_depth(self.context, self.camera_id, depth, 1.0)
+        # get_depth divides by a scale and clips to [0, 1]: scale by the far plane, then undo it
+        depth = mjx.get_depth(self.context, self.camera_id, depth, self.far) * self.far
         return jnp.round(rgb * 255).astype(jnp.uint8), depth[..., 0]

@@ -197,3 +197,47 @@ def test_pixels_wrapper_stacks_frames_and_randomises_per_episode():
     np.testing.assert_array_equal(np.asarray(plain1.obs["state"]), np.asarray(s1.obs["state"]))
     with pytest.raises(ValueError, match="frame_stack"):
         wrappers.Pixels(base, "side", frame_stack=0)
+
+
+_SHADOW_SCENE = """
+<mujoco>
+  <visual><headlight active="0"/></visual>
+  <worldbody>
+    <light directional="true" dir="0 0 -1" pos="0 0 3" castshadow="true" diffuse="0.8 0.8 0.8" ambient="0.2 0.2 0.2"/>
+    <geom name="floor" type="plane" size="2 2 0.1" rgba="0.8 0.8 0.8 1"/>
+    <geom name="block" type="box" pos="0 0 0.5" size="0.2 0.2 0.2" rgba="0.9 0.1 0.1 1"/>
+    <geom name="rod" type="cylinder" pos="0.8 0 0.3" size="0.05 0.3" rgba="0.1 0.9 0.1 1"/>
+    <geom name="egg" type="ellipsoid" pos="-0.8 0 0.3" size="0.1 0.15 0.25" rgba="0.1 0.1 0.9 1"/>
+    <camera name="top" pos="0 -1.2 3" xyaxes="1 0 0 0 0.93 0.37"/>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_shadows_darken_the_floor_under_a_block():
+    m = mujoco.MjModel.from_xml_string(_SHADOW_SCENE)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    poses = render.Poses(jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat).reshape(-1, 3, 3),
+                         jnp.asarray(d.cam_xpos[0]), jnp.asarray(d.cam_xmat[0]).reshape(3, 3))
+    lit = jax.jit(lambda p: render.render_poses(render.make_scene(m, "top", 48, 48), p))(poses)
+    shaded = jax.jit(lambda p: render.render_poses(render.make_scene(m, "top", 48, 48, shadows=True), p))(poses)
+    floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+    seg = np.asarray(lit.segmentation)
+    assert (seg == np.asarray(shaded.segmentation)).all()
+    # a static scene renders from data without poses too (host kinematics, no MJX scan)
+    static = jax.jit(lambda q: render.render_data(render.make_scene(m, "top", 48, 48), _Qpos(q, None, None)))(
+        jnp.zeros(0))
+    np.testing.assert_array_equal(np.asarray(static.segmentation), np.asarray(lit.segmentation))
+    lum_lit = np.asarray(lit.rgb, np.float32).sum(-1)
+    lum_shaded = np.asarray(shaded.rgb, np.float32).sum(-1)
+    on_floor = seg == floor
+    darker = on_floor & (lum_shaded < lum_lit - 30)
+    # the block's shadow falls straight down: a patch of floor, nowhere else changes
+    assert 10 < darker.sum() < on_floor.sum() / 2, darker.sum()
+    assert (lum_shaded[~on_floor] == lum_lit[~on_floor]).all()
+    # the floor is flat and lit head-on: unshadowed floor pixels keep one colour
+    assert np.ptp(lum_lit[on_floor]) <= 3
+    # every primitive of the scene is in view (cylinder and ellipsoid included)
+    ids = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n) for n in ("block", "rod", "egg", "floor")}
+    assert ids <= set(np.unique(seg).tolist())
