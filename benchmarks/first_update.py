@@ -24,35 +24,18 @@ import time
 
 
 def child(args: argparse.Namespace) -> None:
-    """Build, compile and run one chunk; print a JSON line with the timings."""
+    """Build, compile and run the first chunk (``ours_ppo_rate``); print a JSON line with the timings."""
     t0 = float(os.environ["MJXRL_T0"])
     import jax
 
-    from benchmarks.train_throughput import PLAYGROUND_PPO, _block, fit_batch
-    from mjxrl import loops
+    from benchmarks.train_throughput import PLAYGROUND_PPO, fit_batch, ours_ppo_rate, parse_overrides
 
-    t_import = time.time() - t0
-    ppo = fit_batch(dict(PLAYGROUND_PPO), args.envs)
-    for kv in args.set:
-        k, v = kv.split("=", 1)
-        try:
-            ppo[k] = json.loads(v)
-        except json.JSONDecodeError:
-            ppo[k] = v
-    cfg = loops.make_config({"env_id": "CheetahRun", "num_envs": args.envs, "iterations_per_chunk": 1, "impl": "jax",
-                             "total_steps": 10**12}, ppo)
-    setup = loops.build(cfg)
-    state = _block(loops.init_states(setup))
-    t = time.time()
-    chunk = jax.jit(loops.make_chunk_fn(setup), donate_argnums=0).lower(state).compile()
-    compile_s = time.time() - t
-    state, _ = _block(chunk(state))
-    first = time.time() - t0
-    t = time.time()
-    state, _ = _block(chunk(state))
-    steady = setup.steps_per_iteration / (time.time() - t)
-    print("RESULT " + json.dumps({"import_s": t_import, "compile_s": compile_s, "time_to_first_update_s": first,
-                                  "steady_steps_per_s": steady, "device": str(jax.devices()[0])}), flush=True)
+    t_call = time.time()
+    ppo = fit_batch(dict(PLAYGROUND_PPO), args.envs) | parse_overrides(args.set)
+    r = ours_ppo_rate(args.envs, ppo, chunks=1)
+    print("RESULT " + json.dumps({"import_s": t_call - t0, "compile_s": r["compile_s"],
+                                  "time_to_first_update_s": t_call - t0 + r["time_to_first_update_s"],
+                                  "steady_steps_per_s": r["steps_per_s"], "device": str(jax.devices()[0])}), flush=True)
 
 
 def launch(extra_env: dict[str, str], args: argparse.Namespace) -> dict:

@@ -17,7 +17,6 @@ of pixels whose geom id matches the reference's segmentation on 8 of the states.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys

@@ -31,7 +31,6 @@ import time
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 
 from mjxrl import loops
 from mjxrl.algos import ppo
@@ -76,6 +75,18 @@ def to_brax(ppo_cfg: dict[str, Any], num_envs: int) -> dict[str, Any]:
         policy_hidden_layer_sizes=tuple(ppo_cfg["policy_hidden"]),
         value_hidden_layer_sizes=tuple(ppo_cfg["value_hidden"]),
     )
+
+
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` PPO overrides: JSON values, or bare strings such as ``matmul_precision=high``."""
+    out: dict[str, Any] = {}
+    for kv in pairs:
+        k, v = kv.split("=", 1)
+        try:
+            out[k] = json.loads(v)
+        except json.JSONDecodeError:
+            out[k] = v
+    return out
 
 
 def fit_batch(ppo_cfg: dict[str, Any], num_envs: int) -> dict[str, Any]:
@@ -299,12 +310,7 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     cpu_config = on_cpu if args.cpu_config is None else args.cpu_config
     ppo_cfg = dict(CPU_PPO if cpu_config else PLAYGROUND_PPO)
-    for kv in args.set:
-        k, v = kv.split("=", 1)
-        try:
-            ppo_cfg[k] = json.loads(v)
-        except json.JSONDecodeError:  # a bare string such as matmul_precision=high
-            ppo_cfg[k] = v
+    ppo_cfg.update(parse_overrides(args.set))
     ints = lambda s: [int(x) for x in s.split(",") if x]  # noqa: E731
     print(f"device: {device_name()} | ppo config: {'cpu-sized' if cpu_config else 'playground'}")
     print(f"{'kind':10s} {'envs':>7}  {'ours steps/s':>12}  {'anchor':>12}  {'ratio':>7}")

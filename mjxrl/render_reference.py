@@ -16,8 +16,12 @@ import os
 import subprocess
 import sys
 import tempfile
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import mujoco
 
 
 def reference_frames(mj_model, camera: str, height: int, width: int, qpos: np.ndarray,
