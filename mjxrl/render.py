@@ -515,9 +515,8 @@ def _hit_meshes(grp: _Group, o, d, ids):
     """Mesh proxies: o, d [R, n, 3] local; returns t and geom positions [R, c] (c = candidates or n)."""
     box = jnp.asarray(grp.box)
     planes = jnp.asarray(grp.planes)
-    if not grp.candidates:
-        t = _hit_polytope(o, d, planes)
-        return jnp.where(jnp.isfinite(_box_entry(o, d, box[None, :, 0], box[None, :, 1])), t, _INF), ids
+    if not grp.candidates:  # the proxy lies inside its box: no box test needed
+        return _hit_polytope(o, d, planes), ids
     entry = _box_entry(o, d, box[None, :, 0], box[None, :, 1])  # [R, n]
     cand = _smallest(entry, grp.candidates)  # [R, c] nearest boxes first
     take = lambda x: jnp.take_along_axis(x, cand[..., None], 1)  # noqa: E731
