@@ -43,41 +43,53 @@ def trajectory(env, keys, actions) -> tuple[np.ndarray, float]:
     return qpos, keys.shape[0] * actions.shape[0] / (time.perf_counter() - t)
 
 
+def _setting(text: str) -> tuple[int, int, str]:
+    pair, _, loop = text.partition(":")
+    it, ls = (int(x) for x in pair.split("/"))
+    return it, ls, loop or "while"
+
+
 def main(argv: list[str] | None = None) -> None:
     """Measure every setting, print a table, write JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True)
     p.add_argument("--env-id", default="HandReach")
     p.add_argument("--settings", default="100/50,20/50,20/10,10/10,5/5,3/3,2/2",
-                   help="iterations/ls_iterations pairs; the first is the reference")
+                   help="iterations/ls_iterations[:solver_loop] (loop: MJX side only); the first is the reference")
     p.add_argument("--envs", type=int, default=32)
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--mjx", action="store_true", help="also time MJX-JAX on the default device")
     args = p.parse_args(argv)
-    pairs = [tuple(int(x) for x in s.split("/")) for s in args.settings.split(",")]
+    pairs = [_setting(s) for s in args.settings.split(",")]
     base = {"device": device_name(), "versions": versions(), "env_id": args.env_id,
             "command": " ".join(["python -m benchmarks.solver_settings"] + sys.argv[1:])}
     keys = jax.random.split(jax.random.PRNGKey(0), args.envs)
-    size = mjxrl.make(args.env_id, impl="native").action_size
+    native_here = jax.default_backend() == "cpu"
+    size = mjxrl.make(args.env_id, impl="jax" if not native_here else "native").action_size
     actions = jax.random.uniform(jax.random.PRNGKey(1), (args.steps, args.envs, size), minval=-1.0, maxval=1.0)
-    print(f"{args.env_id}: {args.envs} envs x {args.steps} random-action steps; reference {pairs[0][0]}/{pairs[0][1]}")
-    print(f"{'setting':>8} {'median dev':>11} {'max dev':>9} {'finite':>7} {'native/s':>10} {'mjx/s':>9}")
+    # deviations come from native float64 on a CPU; on an accelerator (no native backend) from MJX's float32
+    base["deviation_from"] = "native" if native_here else "mjx"
+    print(f"{args.env_id}: {args.envs} envs x {args.steps} random-action steps; reference {pairs[0][0]}/{pairs[0][1]} "
+          f"(deviation from {base['deviation_from']})")
+    print(f"{'setting':>14} {'median dev':>11} {'max dev':>9} {'finite':>7} {'native/s':>10} {'mjx/s':>9}")
     rows: list[dict[str, Any]] = []
     reference = None
-    for it, ls in pairs:
-        env = mjxrl.make(args.env_id, impl="native", solver_iterations=it, ls_iterations=ls)
-        qpos, rate = trajectory(env, keys, actions)
+    for it, ls, loop in pairs:
+        row = dict(base, iterations=it, ls_iterations=ls, solver_loop=loop)
+        solver = dict(solver_iterations=it, ls_iterations=ls)
+        if native_here:
+            qpos, row["native_steps_per_s"] = trajectory(mjxrl.make(args.env_id, impl="native", **solver), keys, actions)
+        if args.mjx or not native_here:
+            mjx_qpos, row["mjx_steps_per_s"] = trajectory(
+                mjxrl.make(args.env_id, impl="jax", solver_loop=loop, **solver), keys, actions)
+            qpos = qpos if native_here else mjx_qpos
         reference = qpos if reference is None else reference
         dev = np.abs(qpos - reference).max(axis=-1)  # (T, K)
-        row = dict(base, iterations=it, ls_iterations=ls, median_dev=float(np.median(dev.max(axis=0))),
-                   max_dev=float(dev.max()), finite=bool(np.isfinite(qpos).all()), native_steps_per_s=rate)
-        if args.mjx:
-            _, row["mjx_steps_per_s"] = trajectory(
-                mjxrl.make(args.env_id, impl="jax", solver_iterations=it, ls_iterations=ls), keys, actions)
+        row.update(median_dev=float(np.median(dev.max(axis=0))), max_dev=float(dev.max()), finite=bool(np.isfinite(qpos).all()))
         rows.append(row)
-        mjx = f"{row['mjx_steps_per_s']:>9,.0f}" if args.mjx else f"{'-':>9}"
-        print(f"{it:>4}/{ls:<3} {row['median_dev']:>11.2e} {row['max_dev']:>9.2e} {str(row['finite']):>7} "
-              f"{rate:>10,.0f} {mjx}", flush=True)
+        rates = "".join(f"{row[k]:>10,.0f}" if k in row else f"{'-':>10}" for k in ("native_steps_per_s", "mjx_steps_per_s"))
+        print(f"{it:>4}/{ls:<3}{':' + loop:<7} {row['median_dev']:>11.2e} {row['max_dev']:>9.2e} {str(row['finite']):>7} {rates}",
+              flush=True)
         _write(args.out, rows)
     print(f"wrote {args.out}")
 

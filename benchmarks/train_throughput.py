@@ -133,14 +133,16 @@ def start_states(env, num_envs: int, seed: int = 0):
     return _block(jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, num_envs)))
 
 
-def raw_step_runner(num_envs: int, steps: int, impl: str = "jax", threads: int = 0, seed: int = 0, env_id: str = "CheetahRun"):
+def raw_step_runner(num_envs: int, steps: int, impl: str = "jax", threads: int = 0, seed: int = 0, env_id: str = "CheetahRun",
+                    env_over: dict[str, Any] | None = None):
     """A timed runner of ``jit(scan(vmap(env.step)))`` with random actions, and its compile time.
 
     Each call of the runner continues from where the last one stopped and returns its wall time.
+    ``env_over``: env config overrides (``solver_loop``, ``ls_iterations``, ...).
     """
     import mjxrl
 
-    env = mjxrl.make(env_id, impl=impl, threads=threads)
+    env = mjxrl.make(env_id, impl=impl, threads=threads, **(env_over or {}))
     key = jax.random.split(jax.random.PRNGKey(seed))[0]
     state = start_states(env, num_envs, seed)
     step = jax.vmap(env.step)
@@ -167,27 +169,35 @@ def raw_step_runner(num_envs: int, steps: int, impl: str = "jax", threads: int =
     return run, compile_s
 
 
-def ours_raw_step_rate(num_envs: int, steps: int = 1000, seed: int = 0, impl: str = "jax") -> dict[str, float]:
+def ours_raw_step_rate(num_envs: int, steps: int = 1000, seed: int = 0, impl: str = "jax",
+                       env_over: dict[str, Any] | None = None) -> dict[str, float]:
     """mjxrl CheetahRun stepped exactly like :func:`benchmarks.anchor.anchor_raw_step_rate`."""
-    run, compile_s = raw_step_runner(num_envs, steps, impl, seed=seed)
+    run, compile_s = raw_step_runner(num_envs, steps, impl, seed=seed, env_over=env_over)
     run_s = run()
     return {"steps_per_s": num_envs * steps / run_s, "compile_s": compile_s, "run_s": run_s}
 
 
-def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, iterations_per_chunk: int = 1,
-                  impl: str = "jax") -> dict[str, float]:
-    """Steady-state env steps/s of mjxrl's training loop and time to the first update."""
-    t_start = time.perf_counter()
+def compiled_chunk(num_envs: int, ppo_cfg: dict[str, Any], iterations_per_chunk: int = 1, impl: str = "jax",
+                   env_over: dict[str, Any] | None = None):
+    """mjxrl's CheetahRun training chunk, built and compiled: ``(setup, state, chunk, compile_s)``."""
     cfg = loops.make_config(
         {"env_id": "CheetahRun", "num_envs": num_envs, "iterations_per_chunk": iterations_per_chunk, "impl": impl,
          "total_steps": 10**12},
         ppo_cfg,
+        env_over,
     )
     setup = loops.build(cfg)
     state = _block(loops.init_states(setup))
     t = time.perf_counter()
     chunk = jax.jit(loops.make_chunk_fn(setup), donate_argnums=0).lower(state).compile()
-    compile_s = time.perf_counter() - t
+    return setup, state, chunk, time.perf_counter() - t
+
+
+def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, iterations_per_chunk: int = 1,
+                  impl: str = "jax", env_over: dict[str, Any] | None = None) -> dict[str, float]:
+    """Steady-state env steps/s of mjxrl's training loop and time to the first update."""
+    t_start = time.perf_counter()
+    setup, state, chunk, compile_s = compiled_chunk(num_envs, ppo_cfg, iterations_per_chunk, impl, env_over)
     state, m = _block(chunk(state))
     first_update_s = time.perf_counter() - t_start
     t = time.perf_counter()
@@ -216,7 +226,7 @@ def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, itera
 
 def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], anchor: bool, ppo_chunks: int,
         anchor_evals: int, raw_steps: int, out: str | None = None, impl: str = "jax",
-        anchor_precision: str = "default") -> list[dict[str, Any]]:
+        anchor_precision: str = "default", env_over: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """Measure every row (PPO rows first); anchor and ours side by side per env count.
 
     With ``out``, the JSON is rewritten after every row so a run cut short keeps what it measured.
@@ -228,7 +238,8 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
     from mjxrl import physics
 
     impl = physics.resolve_impl(impl)
-    base = {"device": device_name(), "versions": versions(), "command": " ".join(sys.argv), "impl": impl}
+    base = {"device": device_name(), "versions": versions(), "command": " ".join(sys.argv), "impl": impl,
+            "env_overrides": dict(env_over or {})}
     if impl == "native":
         from mjxrl import native
 
@@ -243,7 +254,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
 
     for n in ppo_envs:
         ppo_cfg = fit_batch(ppo_cfg, n)
-        ours = ours_ppo_rate(n, ppo_cfg, ppo_chunks, impl=impl)
+        ours = ours_ppo_rate(n, ppo_cfg, ppo_chunks, impl=impl, env_over=env_over)
         print(f"  ours at {n} envs: {ours['steps_per_s']:,.0f} steps/s ({ours['measured_steps']:,} timed steps)", flush=True)
         ref = None
         if anchor:
@@ -259,7 +270,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
             ref = {k: v for k, v in ref.items() if k != "curve"} | {"curve": ref.get("curve")}
         emit(_row(base, "ppo_train", n, ours, ref, ppo_cfg))
     for n in raw_envs:
-        ours = ours_raw_step_rate(n, raw_steps, impl=impl)
+        ours = ours_raw_step_rate(n, raw_steps, impl=impl, env_over=env_over)
         ref = anchor_mod.anchor_raw_step_rate(n, raw_steps) if anchor else None
         emit(_row(base, "raw_step", n, ours, ref))
     return rows
@@ -307,6 +318,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="matmul precision of the anchor's process-wide default (Brax's own: default)")
     p.add_argument("--impl", default="jax", help="mjxrl physics backend for our side: jax | native | auto")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override (both sides)")
+    p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="CheetahRun config override, ours only (solver_loop=scan, ls_iterations=4, ...)")
     args = p.parse_args(argv)
     cpu_config = on_cpu if args.cpu_config is None else args.cpu_config
     ppo_cfg = dict(CPU_PPO if cpu_config else PLAYGROUND_PPO)
@@ -315,7 +328,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"device: {device_name()} | ppo config: {'cpu-sized' if cpu_config else 'playground'}")
     print(f"{'kind':10s} {'envs':>7}  {'ours steps/s':>12}  {'anchor':>12}  {'ratio':>7}")
     rows = run(ints(args.raw_envs), ints(args.ppo_envs), ppo_cfg, not args.no_anchor, args.ppo_chunks, args.anchor_evals,
-               args.raw_steps, args.out, args.impl, args.anchor_precision)
+               args.raw_steps, args.out, args.impl, args.anchor_precision, parse_overrides(args.env_set))
     _write(args.out, rows)
     print(f"wrote {args.out}")
 

@@ -60,7 +60,7 @@ class CheetahRun(core.Env):
         dm_suite.set_solver(spec, config.solver_iterations, config.ls_iterations)
         dm_suite.limit_contacts(spec, config.max_contact_points, config.max_geom_pairs)
         mj_model = spec.compile()
-        self.physics = physics.load(mj_model, n_substeps=1, impl=config.impl, threads=config.threads, fields=("sensordata",))
+        self.physics = physics.load(mj_model, n_substeps=1, **config.physics_options(), fields=("sensordata",))
         limited = mj_model.jnt_limited.astype(bool)
         self._limited = jnp.asarray(limited)
         self._lower = jnp.asarray(mj_model.jnt_range[:, 0])

@@ -286,7 +286,7 @@ class FetchEnv(core.Env):
         self.config = config
         mj_model = build_spec(self.task, config).compile()
         start = _settle(mj_model, self.task)
-        self.physics = physics.load(mj_model, n_substeps=N_SUBSTEPS, impl=config.impl, threads=config.threads, fields=FIELDS)
+        self.physics = physics.load(mj_model, n_substeps=N_SUBSTEPS, **config.physics_options(), fields=FIELDS)
         m = mj_model
         self._grip_site = m.site("robot0:grip").id
         self._gripper_body = m.body("robot0:gripper_link").id

@@ -37,7 +37,7 @@ class PointMassEasy(core.Env):
         spec = dm_suite.load_suite_spec("point_mass.xml")
         dm_suite.set_solver(spec, config.solver_iterations, config.ls_iterations)
         mj_model = spec.compile()
-        self.physics = physics.load(mj_model, n_substeps=1, impl=config.impl, threads=config.threads, fields=("geom_xpos",))
+        self.physics = physics.load(mj_model, n_substeps=1, **config.physics_options(), fields=("geom_xpos",))
         self._target = mj_model.geom("target").id
         self._mass = mj_model.geom("pointmass").id
         self._target_size = float(mj_model.geom_size[self._target, 0])

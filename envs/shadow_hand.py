@@ -199,7 +199,7 @@ class HandReachEnv(core.Env):
         self.config = config
         mj_model = build_spec(config).compile()
         start = _initial_state(mj_model)
-        self.physics = physics.load(mj_model, n_substeps=N_SUBSTEPS, impl=config.impl, threads=config.threads, fields=FIELDS)
+        self.physics = physics.load(mj_model, n_substeps=N_SUBSTEPS, **config.physics_options(), fields=FIELDS)
         m = mj_model
         self._tips = np.array([m.site(s).id for s in FINGERTIPS])
         lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]

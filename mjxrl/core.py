@@ -94,14 +94,21 @@ class EnvConfig:
     threads: int = 0
     solver_iterations: int = 100
     ls_iterations: int = 50
+    solver_loop: str = "while"
 
     def validate(self) -> None:
         """Raise ``ValueError`` on a value that cannot work."""
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
         physics.resolve_impl(self.impl)
+        if self.solver_loop not in physics.SOLVER_LOOPS:
+            raise ValueError(f"unknown solver_loop {self.solver_loop!r}; valid: {', '.join(physics.SOLVER_LOOPS)}")
         if self.threads < 0:
             raise ValueError(f"threads must be >= 0 (0: every available core), got {self.threads}")
+
+    def physics_options(self) -> dict[str, Any]:
+        """The :func:`mjxrl.physics.load` options every env takes from its config."""
+        return {"impl": self.impl, "threads": self.threads, "solver_loop": self.solver_loop}
 
 
 class Env(abc.ABC):

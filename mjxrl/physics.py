@@ -33,11 +33,15 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
+from mujoco.mjx._src import math as mjx_math
+from mujoco.mjx._src import solver as mjx_solver
+from mujoco.mjx._src.types import DisableBit, SolverType
 
 from mjxrl import native
 
 Impl = Literal["jax", "warp", "native", "auto"]
 VALID_IMPLS = ("auto", "jax", "native", "warp")
+SOLVER_LOOPS = ("while", "scan", "unrolled")
 Params = Mapping[str, jax.Array] | None
 
 
@@ -51,6 +55,7 @@ class Physics:
       n_substeps: physics steps per control step.
       impl: the backend actually in use.
       sim: the native simulator on ``native``, else ``None``.
+      solver_loop: ``jax`` only: how the constraint solver iterates (see :func:`solve`).
     """
 
     mj_model: mujoco.MjModel
@@ -58,6 +63,7 @@ class Physics:
     n_substeps: int
     impl: str
     sim: native.Simulator | None = None
+    solver_loop: str = "while"
 
     @property
     def control_dt(self) -> float:
@@ -94,6 +100,7 @@ def load(
     impl: str = "auto",
     threads: int = 0,
     fields: tuple[str, ...] | None = None,
+    solver_loop: str = "while",
 ) -> Physics:
     """Put a MuJoCo model on the chosen backend.
 
@@ -105,9 +112,13 @@ def load(
       fields: native only: the derived MjData fields the env reads (``sensordata``,
         ``site_xpos``, ...; default ``native.DEFAULT_DERIVED``). ``time``, ``qpos``,
         ``qvel``, ``act``, ``ctrl`` and the mocap poses are always carried.
+      solver_loop: ``jax`` only: ``while`` (MJX's early-exit loop), ``scan`` or
+        ``unrolled`` (a fixed trip count; see :func:`solve`).
     """
     if n_substeps < 1:
         raise ValueError(f"n_substeps must be >= 1, got {n_substeps}")
+    if solver_loop not in SOLVER_LOOPS:
+        raise ValueError(f"unknown solver_loop {solver_loop!r}; valid: {', '.join(SOLVER_LOOPS)}")
     impl = resolve_impl(impl)
     supported = (mujoco.mjtIntegrator.mjINT_EULER, mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
     if mj_model.opt.integrator not in supported:
@@ -116,7 +127,7 @@ def load(
         sim = native.Simulator(mj_model, n_substeps, threads, native.DEFAULT_DERIVED if fields is None else tuple(fields))
         return Physics(mj_model=mj_model, model=None, n_substeps=n_substeps, impl=impl, sim=sim)
     model = mjx.put_model(mj_model, impl=impl)
-    return Physics(mj_model=mj_model, model=model, n_substeps=n_substeps, impl=impl)
+    return Physics(mj_model=mj_model, model=model, n_substeps=n_substeps, impl=impl, solver_loop=solver_loop)
 
 
 def _strip_weak_types(tree):
@@ -154,11 +165,54 @@ def _acceleration_integrate(phys: Physics, m, data: mjx.Data) -> mjx.Data:
     if data._impl.efc_J.size == 0:  # no constraint rows: the smooth acceleration is final
         data = data.replace(qacc=data.qacc_smooth)
     else:
-        data = mjx.solve(m, data)
+        data = solve(m, data, phys.solver_loop)
         data = mjx.sensor_acc(m, data)
     if phys.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER:
         return mjx.euler(m, data)
     return mjx.implicit(m, data)
+
+
+def solve(m, data: mjx.Data, loop: str = "while") -> mjx.Data:
+    """The constraint solve of MJX-JAX (``mjx.solve``), optionally with a fixed trip count.
+
+    ``while`` is ``mjx.solve``: its loop stops once every simulation has converged, which
+    on a GPU means copying the stop flag to the host after each iteration (a sync that
+    drains the launch queue). ``scan`` runs exactly ``opt.iterations`` iterations, each
+    simulation freezing its own solution once converged, so results equal ``mjx.solve``'s
+    (same iterations, same per-simulation stop rule); ``unrolled`` also inlines them.
+    Both rely on MJX's private solver stages (mujoco is pinned in pyproject.toml; a test
+    compares them with ``mjx.solve``).
+    """
+    if loop == "while" or m.opt.iterations == 1:
+        return mjx.solve(m, data)
+    qacc = data.qacc_smooth
+    if not m.opt.disableflags & DisableBit.WARMSTART:
+        warm = mjx_solver.Context.create(m, data.replace(qacc=data.qacc_warmstart), grad=False)
+        smooth = mjx_solver.Context.create(m, data.replace(qacc=data.qacc_smooth), grad=False)
+        qacc = jnp.where(warm.cost < smooth.cost, data.qacc_warmstart, data.qacc_smooth)
+    data = data.replace(qacc=qacc)
+
+    def converged(ctx):
+        improvement = mjx_solver._rescale(m, data, ctx.prev_cost - ctx.cost)  # noqa: SLF001
+        gradient = mjx_solver._rescale(m, data, mjx_math.norm(ctx.grad))  # noqa: SLF001
+        return (improvement < m.opt.tolerance) | (gradient < m.opt.tolerance)
+
+    def iteration(ctx, _):
+        new = mjx_solver._linesearch(m, data, ctx)  # noqa: SLF001
+        new = mjx_solver._update_constraint(m, data, new)  # noqa: SLF001
+        new = mjx_solver._update_gradient(m, data, new)  # noqa: SLF001
+        if m.opt.solver == SolverType.NEWTON:
+            search = -new.Mgrad
+        else:  # conjugate gradient, Polak-Ribiere
+            beta = jnp.dot(new.grad, new.Mgrad - ctx.Mgrad) / jnp.maximum(mujoco.mjMINVAL, jnp.dot(ctx.grad, ctx.Mgrad))
+            search = -new.Mgrad + jnp.maximum(0.0, beta) * ctx.search
+        new = new.replace(search=search, solver_niter=ctx.solver_niter + 1)
+        done = converged(ctx)
+        return jax.tree.map(lambda a, b: jnp.where(done, b, a), new, ctx), None
+
+    ctx = mjx_solver.Context.create(m, data)
+    ctx, _ = jax.lax.scan(iteration, ctx, None, length=int(m.opt.iterations), unroll=loop == "unrolled")
+    return data.tree_replace({"qfrc_constraint": ctx.qfrc_constraint, "qacc": ctx.qacc, "_impl.efc_force": ctx.efc_force})
 
 
 def _mjx_inputs(data, fields: Mapping[str, jax.Array]):

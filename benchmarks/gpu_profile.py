@@ -1,0 +1,150 @@
+"""Where the time goes on the device: ``jax.profiler`` traces of CheetahRun, summarised.
+
+For each case the compiled program runs once untraced (warm-up) and once under
+``jax.profiler.trace``; the Perfetto trace is then reduced to: wall time, device busy time
+(union of kernel intervals on the device's streams), idle fraction, kernel count per env
+step (or per PPO iteration), host<->device copies, and the kernels that take the most time.
+A low busy fraction means the step is bound by launches and host syncs, not by the math.
+
+Cases (``--cases``):
+  * ``raw:<loop>``: ``--steps`` raw env steps at ``--envs`` with the solver loop ``<loop>``
+    (``while`` = MJX's early-exit loop, ``scan`` = fixed trip count, see ``physics.solve``);
+  * ``ppo:<loop>``: one PPO iteration with Playground's CheetahRun config (``--set`` overrides).
+
+Usage (device)::
+
+    python -m benchmarks.gpu_profile --out $OUT/gpu_profile.json --trace-dir $OUT/traces \\
+        --cases raw:while,raw:scan,ppo:scan --set matmul_precision=high
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import sys
+import time
+from typing import Any
+
+import jax
+
+from benchmarks.train_throughput import (PLAYGROUND_PPO, _block, _write, compiled_chunk, device_name, fit_batch,
+                                         parse_overrides, raw_step_runner, versions)
+
+
+def _device_pids(events: list[dict]) -> dict[int, str]:
+    names = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
+    return {pid: n for pid, n in names.items() if "/device:" in n and "CPU" not in n}
+
+
+def _union_length(intervals: list[tuple[float, float]]) -> float:
+    total, end = 0.0, -float("inf")
+    for a, b in sorted(intervals):
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total
+
+
+def summarise_trace(trace_dir: str, top: int = 12) -> dict[str, Any]:
+    """Reduce the newest Perfetto trace under ``trace_dir`` to the numbers in the module docstring."""
+    path = sorted(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True), key=os.path.getmtime)[-1]
+    with gzip.open(path) as f:
+        data = json.load(f)
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    pids = _device_pids(events)
+    ops = [e for e in events if e.get("ph") == "X" and e.get("pid") in pids and "dur" in e]
+    if not ops:
+        return {"error": f"no device events in {path}", "processes": sorted(pids.values())}
+    intervals = [(e["ts"], e["ts"] + e["dur"]) for e in ops]
+    span_us = max(b for _, b in intervals) - min(a for a, _ in intervals)
+    busy_us = _union_length(intervals)
+    per_name: dict[str, list[float]] = collections.defaultdict(list)
+    for e in ops:
+        per_name[e["name"]].append(e["dur"])
+    copies = [e for e in ops if "memcpy" in e["name"].lower() or "MemcpyD2H" in e["name"] or "MemcpyH2D" in e["name"]]
+    ranked = sorted(per_name.items(), key=lambda kv: -sum(kv[1]))[:top]
+    return {
+        "trace": os.path.relpath(path, trace_dir),
+        "device_span_s": span_us * 1e-6,
+        "device_busy_s": busy_us * 1e-6,
+        "busy_fraction": busy_us / span_us if span_us else 0.0,
+        "device_ops": len(ops),
+        "copies": len(copies),
+        "top_ops": [{"name": n[:120], "count": len(d), "total_ms": sum(d) * 1e-3} for n, d in ranked],
+    }
+
+
+def _traced(fn, trace_dir: str) -> tuple[float, dict[str, Any]]:
+    """Wall seconds of one traced call of ``fn`` and the trace summary."""
+    os.makedirs(trace_dir, exist_ok=True)
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        t = time.perf_counter()
+        fn()
+        wall = time.perf_counter() - t
+    return wall, summarise_trace(trace_dir)
+
+
+def profile_raw(loop: str, num_envs: int, steps: int, trace_dir: str) -> dict[str, Any]:
+    """Raw env steps with the given solver loop."""
+    run, compile_s = raw_step_runner(num_envs, steps, env_over={"solver_loop": loop})
+    untraced = run()
+    wall, summary = _traced(run, trace_dir)
+    return dict(summary, compile_s=compile_s, untraced_s=untraced, traced_wall_s=wall,
+                steps_per_s=num_envs * steps / untraced, ops_per_env_step=summary.get("device_ops", 0) / steps)
+
+
+def profile_ppo(loop: str, num_envs: int, ppo_over: dict[str, Any], trace_dir: str) -> dict[str, Any]:
+    """One PPO iteration (rollout + update) of Playground's config."""
+    ppo_cfg = fit_batch(dict(PLAYGROUND_PPO), num_envs) | ppo_over
+    setup, state, chunk, compile_s = compiled_chunk(num_envs, ppo_cfg, env_over={"solver_loop": loop})
+    box = [_block(chunk(state))[0]]
+
+    def once():
+        box[0] = _block(chunk(box[0]))[0]
+
+    t = time.perf_counter()
+    once()
+    untraced = time.perf_counter() - t
+    wall, summary = _traced(once, trace_dir)
+    return dict(summary, compile_s=compile_s, untraced_s=untraced, traced_wall_s=wall,
+                steps_per_s=setup.steps_per_iteration / untraced, ppo_overrides=ppo_over)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """CLI: see the module docstring."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--out", required=True)
+    p.add_argument("--trace-dir", required=True)
+    p.add_argument("--cases", default="raw:while,raw:scan,ppo:while")
+    p.add_argument("--envs", type=int, default=2048)
+    p.add_argument("--steps", type=int, default=30, help="raw env steps per traced call")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override")
+    args = p.parse_args(argv)
+    base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.gpu_profile"] + sys.argv[1:]),
+            "num_envs": args.envs}
+    rows = []
+    print(f"{'case':14s} {'steps/s':>12} {'busy':>6} {'ops/step':>9} {'copies':>7}  top op")
+    for case in args.cases.split(","):
+        kind, _, loop = case.partition(":")
+        loop = loop or "while"
+        trace_dir = os.path.join(args.trace_dir, f"{kind}_{loop}")
+        if kind == "raw":
+            r = profile_raw(loop, args.envs, args.steps, trace_dir)
+        elif kind == "ppo":
+            r = profile_ppo(loop, args.envs, parse_overrides(args.set), trace_dir)
+        else:
+            raise SystemExit(f"unknown case kind {kind!r} in {case!r}; valid: raw:<loop>, ppo:<loop>")
+        rows.append(dict(base, case=case, **r))
+        _write(args.out, rows)
+        top = r.get("top_ops", [{}])[0].get("name", r.get("error", "?"))[:40]
+        print(f"{case:14s} {r['steps_per_s']:>12,.0f} {r.get('busy_fraction', 0):>6.2f} "
+              f"{r.get('ops_per_env_step', r.get('device_ops', 0)):>9,.0f} {r.get('copies', 0):>7}  {top}", flush=True)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
