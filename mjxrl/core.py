@@ -94,7 +94,7 @@ class EnvConfig:
     threads: int = 0
     solver_iterations: int = 100
     ls_iterations: int = 50
-    solver_loop: str = "while"
+    solver_loop: str = "scan"  # MJX-JAX constraint-solver loop, see physics.solve
 
     def validate(self) -> None:
         """Raise ``ValueError`` on a value that cannot work."""

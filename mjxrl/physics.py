@@ -63,7 +63,7 @@ class Physics:
     n_substeps: int
     impl: str
     sim: native.Simulator | None = None
-    solver_loop: str = "while"
+    solver_loop: str = "scan"
 
     @property
     def control_dt(self) -> float:
@@ -100,7 +100,7 @@ def load(
     impl: str = "auto",
     threads: int = 0,
     fields: tuple[str, ...] | None = None,
-    solver_loop: str = "while",
+    solver_loop: str = "scan",
 ) -> Physics:
     """Put a MuJoCo model on the chosen backend.
 
@@ -112,8 +112,8 @@ def load(
       fields: native only: the derived MjData fields the env reads (``sensordata``,
         ``site_xpos``, ...; default ``native.DEFAULT_DERIVED``). ``time``, ``qpos``,
         ``qvel``, ``act``, ``ctrl`` and the mocap poses are always carried.
-      solver_loop: ``jax`` only: ``while`` (MJX's early-exit loop), ``scan`` or
-        ``unrolled`` (a fixed trip count; see :func:`solve`).
+      solver_loop: ``jax`` only: ``scan`` (default: a fixed trip count, no host sync per
+        iteration on a GPU), ``unrolled`` or ``while`` (MJX's early-exit loop); see :func:`solve`.
     """
     if n_substeps < 1:
         raise ValueError(f"n_substeps must be >= 1, got {n_substeps}")
@@ -172,7 +172,7 @@ def _acceleration_integrate(phys: Physics, m, data: mjx.Data) -> mjx.Data:
     return mjx.implicit(m, data)
 
 
-def solve(m, data: mjx.Data, loop: str = "while") -> mjx.Data:
+def solve(m, data: mjx.Data, loop: str = "scan") -> mjx.Data:
     """The constraint solve of MJX-JAX (``mjx.solve``), optionally with a fixed trip count.
 
     ``while`` is ``mjx.solve``: its loop stops once every simulation has converged, which
@@ -181,7 +181,8 @@ def solve(m, data: mjx.Data, loop: str = "while") -> mjx.Data:
     simulation freezing its own solution once converged, so results equal ``mjx.solve``'s
     (same iterations, same per-simulation stop rule); ``unrolled`` also inlines them.
     Both rely on MJX's private solver stages (mujoco is pinned in pyproject.toml; a test
-    compares them with ``mjx.solve``).
+    compares them with ``mjx.solve``). On an H200 at 2048 cheetahs ``scan`` steps 6 % faster
+    than ``while`` and ``unrolled`` 3 % slower (``benchmarks/results/gpu_profile.json``).
     """
     if loop == "while" or m.opt.iterations == 1:
         return mjx.solve(m, data)
