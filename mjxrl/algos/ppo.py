@@ -23,6 +23,7 @@ from typing import Any, Callable, Literal
 import jax
 import jax.numpy as jnp
 import optax
+from jax.flatten_util import ravel_pytree
 from brax.training.acme import running_statistics
 from flax import struct
 
@@ -72,6 +73,11 @@ class PPOConfig:
     # "high" lets GPUs use TF32 tensor cores (about 3x faster matmuls, 10-bit mantissa inputs),
     # "default" is the platform's default (bf16 passes on TPU). Physics is not affected.
     matmul_precision: Literal["highest", "high", "default"] = "highest"
+    # optimise all network parameters as one flat vector: the same update up to float
+    # rounding (Adam is elementwise; measured 9e-8 after one step), but each minibatch step
+    # carries 3 buffers instead of 3 per weight array through the update loop: ~22 % fewer
+    # HLO ops in a CheetahRun chunk, fewer small kernels and copies per step on a GPU
+    flat_optimizer: bool = True
 
     @property
     def num_sequences(self) -> int:
@@ -199,7 +205,7 @@ def init(key: jax.Array, obs_shapes: dict[str, tuple[int, ...]], action_size: in
     specs = {k: jax.ShapeDtypeStruct(s, jnp.float32) for k, s in obs_shapes.items() if len(s) == 1}
     return PPOState(
         params=params,
-        opt_state=_optimizer(config).init(params),
+        opt_state=_optimizer(config).init(ravel_pytree(params)[0] if config.flat_optimizer else params),
         normalizer=running_statistics.init_state(specs),
         key=key,
         kl_coef=jnp.asarray(config.kl_coef_init, jnp.float32),
@@ -331,7 +337,9 @@ def _update(state, batch, config, action_size, shard_minibatches):
     old_mean, old_std = _replay_policy(state.params["policy"], state, config, action_size, batch)
     data = (batch, adv, targets, value, old_mean, old_std)
     optimizer = _optimizer(config)
-    grad_fn = jax.grad(_loss, has_aux=True)
+    # the loop optimises `params` as given or as one flat vector (see PPOConfig.flat_optimizer)
+    params, unravel = ravel_pytree(state.params) if config.flat_optimizer else (state.params, lambda p: p)
+    grad_fn = jax.grad(lambda p, *args: _loss(unravel(p), *args), has_aux=True)
     n_seq = batch.reward.shape[0]
     if n_seq % config.num_minibatches:
         raise ValueError(f"{n_seq} sequences do not split into {config.num_minibatches} minibatches")
@@ -352,8 +360,9 @@ def _update(state, batch, config, action_size, shard_minibatches):
 
     key, sub = jax.random.split(state.key)
     (params, opt_state), metrics = jax.lax.scan(
-        epoch, (state.params, state.opt_state), jax.random.split(sub, config.num_updates_per_batch)
+        epoch, (params, state.opt_state), jax.random.split(sub, config.num_updates_per_batch)
     )
+    params = unravel(params)
     metrics = jax.tree.map(jnp.mean, metrics)
     kl_coef = state.kl_coef
     if config.objective == "kl":
