@@ -14,6 +14,9 @@ intervals; the time reported is the first evaluation at or above ``--target``
 Usage::
 
     python -m benchmarks.time_to_return --out benchmarks/results/cpu_time_to_300.json
+    # the GPU learning check (issue 8): Playground's config, 20M steps, 3 seeds, no early stop
+    python -m benchmarks.time_to_return --playground-config --num-envs 2048 --target 1e9 --max-steps 20000000 \
+        --eval-every 5 --seeds 0,1,2 --no-anchor --set matmul_precision=high --out gpu_learning_20m.json
 """
 
 from __future__ import annotations
@@ -26,16 +29,17 @@ from typing import Any
 import jax
 import numpy as np
 
-from benchmarks.train_throughput import CPU_PPO, _write, device_name, fit_batch, to_brax, versions
+from benchmarks.train_throughput import CPU_PPO, PLAYGROUND_PPO, _write, device_name, fit_batch, parse_overrides, to_brax, versions
 from mjxrl import loops
 
 
-def ours_time_to_return(target: float, num_envs: int, max_steps: int, eval_every: int, ppo_cfg: dict, impl: str) -> dict[str, Any]:
+def ours_time_to_return(target: float, num_envs: int, max_steps: int, eval_every: int, ppo_cfg: dict, impl: str,
+                        seed: int = 0) -> dict[str, Any]:
     """Train until the evaluation return reaches ``target`` (or ``max_steps``)."""
     t0 = time.perf_counter()
     cfg = loops.make_config(
         {"env_id": "CheetahRun", "num_envs": num_envs, "total_steps": max_steps, "eval_envs": 32, "impl": impl,
-         "eval_at_end": False},
+         "eval_at_end": False, "seed": seed},
         ppo_cfg,
     )
     setup = loops.build(cfg)
@@ -55,6 +59,11 @@ def ours_time_to_return(target: float, num_envs: int, max_steps: int, eval_every
         print(f"  ours   {curve[-1][0]:7.1f}s {steps:>10,} steps  eval {row['eval_return']:7.1f}", flush=True)
         if row["eval_return"] >= target:
             break
+    if chunks % eval_every:  # the last evaluation is at the end of training
+        row = {"iteration": iteration}
+        loops._attach_eval(setup, state, [row])  # noqa: SLF001
+        curve.append((time.perf_counter() - t0, iteration * setup.steps_per_iteration, row["eval_return"]))
+        print(f"  ours   {curve[-1][0]:7.1f}s {curve[-1][1]:>10,} steps  eval {row['eval_return']:7.1f}", flush=True)
     return _summary(curve, target, setup.config.ppo.__dict__ | {"num_envs": num_envs, "impl": setup.env.physics.impl})
 
 
@@ -76,6 +85,8 @@ def _summary(curve, target, config) -> dict[str, Any]:
         "time_to_target_s": hit[0] if hit else None,
         "steps_to_target": hit[1] if hit else None,
         "best_eval_return": max(c[2] for c in curve) if curve else float("nan"),
+        "final_eval_return": curve[-1][2] if curve else float("nan"),
+        "final_steps": curve[-1][1] if curve else 0,
         "curve": curve,
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in config.items() if k != "eval_env"},
     }
@@ -93,13 +104,27 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--anchor-steps", type=int, default=6_000_000)
     p.add_argument("--anchor-evals", type=int, default=16)
     p.add_argument("--no-anchor", action="store_true")
+    p.add_argument("--seeds", default="0", help="ours: comma-separated seeds, one training run each")
+    p.add_argument("--playground-config", action="store_true",
+                   help="Playground's CheetahRun PPO config on both sides (the GPU comparison) instead of the CPU-sized one")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override (both sides)")
     args = p.parse_args(argv)
-    ppo_cfg = fit_batch(dict(CPU_PPO), args.num_envs)
+    ppo_cfg = fit_batch(dict(PLAYGROUND_PPO if args.playground_config else CPU_PPO), args.num_envs) | parse_overrides(args.set)
     base = {"device": device_name(), "versions": versions(), "num_envs": args.num_envs, "target": args.target,
             "command": " ".join(["python -m benchmarks.time_to_return"] + sys.argv[1:])}
     print(f"device: {base['device']}")
-    ours = ours_time_to_return(args.target, args.num_envs, args.max_steps, args.eval_every, ppo_cfg, args.impl)
+    seeds = [int(x) for x in args.seeds.split(",")]
+    runs = []
+    for seed in seeds:
+        runs.append(dict(ours_time_to_return(args.target, args.num_envs, args.max_steps, args.eval_every, ppo_cfg, args.impl,
+                                             seed), seed=seed))
+        _write(args.out, [dict(base, kind="time_to_return", ours_seeds=runs)])
+    ours = runs[0]
     row = dict(base, kind="time_to_return", impl=ours["config"]["impl"], ours=ours)
+    if len(runs) > 1:
+        finals = [r["final_eval_return"] for r in runs]
+        row.update(ours_seeds=runs, ours_final_eval_mean=float(np.mean(finals)), ours_final_eval_min=float(np.min(finals)))
+        print(f"ours over seeds {seeds}: final eval {', '.join(f'{f:.0f}' for f in finals)} (mean {np.mean(finals):.0f})")
     _write(args.out, [row])
     if not args.no_anchor:
         ref = anchor_time_to_return(args.target, args.num_envs, args.anchor_steps, args.anchor_evals, ppo_cfg)
