@@ -17,6 +17,7 @@ Usage::
     # the GPU learning check (issue 8): Playground's config, 20M steps, 3 seeds, no early stop
     python -m benchmarks.time_to_return --playground-config --num-envs 2048 --target 1e9 --max-steps 20000000 \
         --eval-every 5 --seeds 0,1,2 --no-anchor --set matmul_precision=high --out gpu_learning_20m.json
+    # (on the device: STAGES=learning bash benchmarks/run_gpu_issue8.sh)
 """
 
 from __future__ import annotations
