@@ -178,11 +178,11 @@ def ours_raw_step_rate(num_envs: int, steps: int = 1000, seed: int = 0, impl: st
 
 
 def compiled_chunk(num_envs: int, ppo_cfg: dict[str, Any], iterations_per_chunk: int = 1, impl: str = "jax",
-                   env_over: dict[str, Any] | None = None):
+                   env_over: dict[str, Any] | None = None, train_over: dict[str, Any] | None = None):
     """mjxrl's CheetahRun training chunk, built and compiled: ``(setup, state, chunk, compile_s)``."""
     cfg = loops.make_config(
         {"env_id": "CheetahRun", "num_envs": num_envs, "iterations_per_chunk": iterations_per_chunk, "impl": impl,
-         "total_steps": 10**12},
+         "total_steps": 10**12, **(train_over or {})},
         ppo_cfg,
         env_over,
     )
@@ -194,10 +194,11 @@ def compiled_chunk(num_envs: int, ppo_cfg: dict[str, Any], iterations_per_chunk:
 
 
 def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, iterations_per_chunk: int = 1,
-                  impl: str = "jax", env_over: dict[str, Any] | None = None) -> dict[str, float]:
+                  impl: str = "jax", env_over: dict[str, Any] | None = None,
+                  train_over: dict[str, Any] | None = None) -> dict[str, float]:
     """Steady-state env steps/s of mjxrl's training loop and time to the first update."""
     t_start = time.perf_counter()
-    setup, state, chunk, compile_s = compiled_chunk(num_envs, ppo_cfg, iterations_per_chunk, impl, env_over)
+    setup, state, chunk, compile_s = compiled_chunk(num_envs, ppo_cfg, iterations_per_chunk, impl, env_over, train_over)
     state, m = _block(chunk(state))
     first_update_s = time.perf_counter() - t_start
     t = time.perf_counter()
@@ -226,7 +227,8 @@ def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, itera
 
 def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], anchor: bool, ppo_chunks: int,
         anchor_evals: int, raw_steps: int, out: str | None = None, impl: str = "jax",
-        anchor_precision: str = "default", env_over: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+        anchor_precision: str = "default", env_over: dict[str, Any] | None = None,
+        train_over: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """Measure every row (PPO rows first); anchor and ours side by side per env count.
 
     With ``out``, the JSON is rewritten after every row so a run cut short keeps what it measured.
@@ -239,7 +241,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
 
     impl = physics.resolve_impl(impl)
     base = {"device": device_name(), "versions": versions(), "command": " ".join(sys.argv), "impl": impl,
-            "env_overrides": dict(env_over or {})}
+            "env_overrides": dict(env_over or {}), "train_overrides": dict(train_over or {})}
     if impl == "native":
         from mjxrl import native
 
@@ -254,7 +256,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
 
     for n in ppo_envs:
         ppo_cfg = fit_batch(ppo_cfg, n)
-        ours = ours_ppo_rate(n, ppo_cfg, ppo_chunks, impl=impl, env_over=env_over)
+        ours = ours_ppo_rate(n, ppo_cfg, ppo_chunks, impl=impl, env_over=env_over, train_over=train_over)
         print(f"  ours at {n} envs: {ours['steps_per_s']:,.0f} steps/s ({ours['measured_steps']:,} timed steps)", flush=True)
         ref = None
         if anchor:
@@ -320,6 +322,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override (both sides)")
     p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
                    help="CheetahRun config override, ours only (solver_loop=scan, ls_iterations=4, ...)")
+    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="mjxrl train config override, ours only (reset_pool=4, ...)")
     args = p.parse_args(argv)
     cpu_config = on_cpu if args.cpu_config is None else args.cpu_config
     ppo_cfg = dict(CPU_PPO if cpu_config else PLAYGROUND_PPO)
@@ -328,7 +332,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"device: {device_name()} | ppo config: {'cpu-sized' if cpu_config else 'playground'}")
     print(f"{'kind':10s} {'envs':>7}  {'ours steps/s':>12}  {'anchor':>12}  {'ratio':>7}")
     rows = run(ints(args.raw_envs), ints(args.ppo_envs), ppo_cfg, not args.no_anchor, args.ppo_chunks, args.anchor_evals,
-               args.raw_steps, args.out, args.impl, args.anchor_precision, parse_overrides(args.env_set))
+               args.raw_steps, args.out, args.impl, args.anchor_precision, parse_overrides(args.env_set),
+               parse_overrides(args.train_set))
     _write(args.out, rows)
     print(f"wrote {args.out}")
 

@@ -54,6 +54,8 @@ class EnvState:
       metrics: named per-step task metrics (e.g. ``success``, reward terms).
       final_obs: the pre-reset observation of the transition (set by auto-reset).
       stats: episode statistics (set by auto-reset).
+      starts: start states this env restarts from (``VecEnv(reset_pool=k)``: a leading
+        axis of k), ``None`` when every episode starts from a real reset.
     """
 
     data: Any
@@ -67,6 +69,7 @@ class EnvState:
     metrics: dict[str, jax.Array] = struct.field(default_factory=dict)
     final_obs: Obs | None = None
     stats: EpisodeStats | None = None
+    starts: Any = None
 
     @property
     def done(self) -> jax.Array:

@@ -52,6 +52,7 @@ class TrainConfig:
     num_seeds: int = 1
     action_repeat: int = 1
     iterations_per_chunk: int = 0
+    reset_pool: int = 0  # > 0: episodes restart from one of this many start states per env (wrappers.VecEnv)
     checkpoint_every_chunks: int = 1
     eval_envs: int = 16
     eval_every_chunks: int = 0
@@ -67,9 +68,10 @@ class TrainConfig:
         for name in ("num_envs", "total_steps", "num_seeds", "action_repeat", "checkpoint_every_chunks", "eval_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        if self.iterations_per_chunk < 0 or self.eval_every_chunks < 0 or self.threads < 0 or self.devices < 0:
+        if min(self.iterations_per_chunk, self.eval_every_chunks, self.threads, self.devices, self.reset_pool) < 0:
             raise ValueError(
-                "train.iterations_per_chunk, train.eval_every_chunks, train.threads and train.devices must be >= 0"
+                "train.iterations_per_chunk, train.eval_every_chunks, train.threads, train.devices and "
+                "train.reset_pool must be >= 0"
             )
 
 
@@ -208,7 +210,7 @@ def build(config: ExperimentConfig) -> Setup:
     # explicit count still works (the policy and the update are sharded; tests use it).
     devices = 1 if tc.devices == 0 and env.physics.impl == "native" else tc.devices
     mesh = make_mesh(devices, tc.num_envs)
-    vec = wrappers.VecEnv(env, tc.num_envs)
+    vec = wrappers.VecEnv(env, tc.num_envs, tc.reset_pool)
     return Setup(config, env, vec, num_unrolls, k, per_iter, total_iters, mesh)
 
 

@@ -179,13 +179,23 @@ class VecEnv:
 
     ``reset(key)`` and ``step(state, action)`` take and return batched ``EnvState``s
     (leading axis ``num_envs``) whose ``final_obs`` and ``stats`` are set.
+
+    ``reset_pool=k`` (> 0): :meth:`reset` draws k start states per env (real resets,
+    fresh keys) and a finished episode restarts from one of its env's k, picked with the
+    env's key, which is then refreshed; no reset is computed after the start. For tasks
+    whose reset is expensive and whose start carries no task randomness that must be new
+    each episode (CheetahRun settles 200 physics steps per reset: a 1000-step episode costs
+    1200 steps with real resets). Brax's training wrapper is the k = 1 case.
     """
 
-    def __init__(self, env: core.Env, num_envs: int):
+    def __init__(self, env: core.Env, num_envs: int, reset_pool: int = 0):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if reset_pool < 0:
+            raise ValueError(f"reset_pool must be >= 0 (0: a real reset per episode), got {reset_pool}")
         self.env = env
         self.num_envs = num_envs
+        self.reset_pool = reset_pool
 
     @property
     def action_size(self) -> int:
@@ -205,8 +215,14 @@ class VecEnv:
 
     def reset(self, key: jax.Array) -> core.EnvState:
         """Reset every env with its own key."""
-        state = jax.vmap(self.env.reset)(jax.random.split(key, self.num_envs))
-        return state.replace(final_obs=state.obs, stats=self._fresh_stats(state))
+        keys = jax.random.split(key, self.num_envs)
+        if not self.reset_pool:
+            state = jax.vmap(self.env.reset)(keys)
+            return state.replace(final_obs=state.obs, stats=self._fresh_stats(state))
+        pool_keys = jax.vmap(lambda k: jax.random.split(k, self.reset_pool))(keys)
+        starts = jax.vmap(jax.vmap(self.env.reset))(pool_keys)  # [num_envs, k, ...]
+        state = jax.tree.map(lambda x: x[:, 0], starts)
+        return state.replace(final_obs=state.obs, stats=self._fresh_stats(state), starts=starts)
 
     def step(self, state: core.EnvState, action: jax.Array, axis_names: tuple[str, ...] = ()) -> core.EnvState:
         """Step every env; envs that finished (or went NaN) start a new episode.
@@ -215,7 +231,7 @@ class VecEnv:
         branch is taken when any env of any of them finished, which keeps it a real
         branch (a batched predicate would make vmap compute the reset every step).
         """
-        inner = state.replace(final_obs=None, stats=None)
+        inner = state.replace(final_obs=None, stats=None, starts=None)
         stepped = jax.vmap(self.env.step)(inner, action)
         bad = ~jax.vmap(_finite)(stepped)
         # NaN envs: zero reward, terminated, zeroed obs (never read: the env is reset)
@@ -231,8 +247,9 @@ class VecEnv:
 
         def do_reset(s):
             keys = jax.vmap(lambda k: jax.random.split(k)[1])(s.key)
-            fresh = jax.vmap(self.env.reset)(keys)
-            return _where(done, fresh, s)
+            if not self.reset_pool:
+                return _where(done, jax.vmap(self.env.reset)(keys), s)
+            return _where(done, self._from_pool(state.starts, keys), s)
 
         any_done = jnp.any(done).astype(jnp.int32)
         for name in axis_names:
@@ -240,7 +257,14 @@ class VecEnv:
         after = jax.lax.cond(any_done > 0, do_reset, lambda s: s, stepped)
         # the transition's reward/flags belong to the step just taken, not to the reset
         after = after.replace(reward=stepped.reward, terminated=stepped.terminated, truncated=stepped.truncated)
-        return after.replace(final_obs=final_obs, stats=stats)
+        return after.replace(final_obs=final_obs, stats=stats, starts=state.starts)
+
+    def _from_pool(self, starts: core.EnvState, keys: jax.Array) -> core.EnvState:
+        """One of each env's pooled start states, picked by (and then keyed with) ``keys``."""
+        pick, fresh = jax.vmap(jax.random.split, out_axes=1)(keys)
+        idx = jax.vmap(lambda k: jax.random.randint(k, (), 0, self.reset_pool))(pick)
+        chosen = jax.tree.map(lambda x: x[jnp.arange(self.num_envs), idx], starts.replace(starts=None))
+        return chosen.replace(key=fresh)
 
     def _update_stats(self, stats, stepped, done, bad) -> core.EpisodeStats:
         ret = stats.episode_return + stepped.reward

@@ -82,6 +82,26 @@ def test_resets_use_fresh_randomness():
     assert len({tuple(np.round(r, 6)) for r in first_reset}) == 4, "each env draws its own start"
 
 
+def test_reset_pool_restarts_from_pooled_starts_with_fresh_keys():
+    env = mjxrl.make("PointMassEasy", **{**SMALL_ENV, "episode_length": 2})
+    vec = wrappers.VecEnv(env, 4, reset_pool=3)
+    trace = _run(vec, 12, jnp.zeros((4, env.action_size)))
+    starts = np.asarray(trace[0][0].starts.obs["state"])  # [envs, 3, obs]
+    assert len({tuple(np.round(r, 6)) for r in starts.reshape(-1, starts.shape[-1])}) == 12, "12 real resets"
+    np.testing.assert_array_equal(trace[0][0].obs["state"], starts[:, 0])
+    picked = set()
+    for _, after in trace[1::2]:  # every second step ends an episode: the state after it is a start
+        obs = np.asarray(after.obs["state"])
+        for i in range(4):
+            match = [j for j in range(3) if np.array_equal(obs[i], starts[i, j])]
+            assert match, f"env {i} restarted from a state outside its pool"
+            picked.add((i, match[0]))
+        assert not np.array_equal(np.asarray(after.key), np.asarray(trace[0][0].key))
+    assert len(picked) > 4, "restarts must draw from the whole pool, not one entry per env"
+    with pytest.raises(ValueError, match="reset_pool must be >= 0"):
+        wrappers.VecEnv(env, 4, reset_pool=-1)
+
+
 def test_action_repeat_sums_rewards_and_shortens_episodes():
     env = mjxrl.make("PointMassEasy", **{**SMALL_ENV, "episode_length": 6})
     rep = wrappers.ActionRepeat(env, 3)
