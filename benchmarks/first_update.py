@@ -32,7 +32,7 @@ def child(args: argparse.Namespace) -> None:
 
     t_call = time.time()
     ppo = fit_batch(dict(PLAYGROUND_PPO), args.envs) | parse_overrides(args.set)
-    r = ours_ppo_rate(args.envs, ppo, chunks=1)
+    r = ours_ppo_rate(args.envs, ppo, chunks=1, env_over=parse_overrides(args.env_set))
     print("RESULT " + json.dumps({"import_s": t_call - t0, "compile_s": r["compile_s"],
                                   "time_to_first_update_s": t_call - t0 + r["time_to_first_update_s"],
                                   "steady_steps_per_s": r["steps_per_s"], "device": str(jax.devices()[0])}), flush=True)
@@ -44,6 +44,8 @@ def launch(extra_env: dict[str, str], args: argparse.Namespace) -> dict:
     cmd = [sys.executable, "-m", "benchmarks.first_update", "--child", "--envs", str(args.envs)]
     for kv in args.set:
         cmd += ["--set", kv]
+    for kv in args.env_set:
+        cmd += ["--env-set", kv]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
     lines = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")]
     if res.returncode or not lines:
@@ -57,6 +59,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", default=None)
     p.add_argument("--envs", type=int, default=2048)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override")
+    p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE", help="CheetahRun config override")
     p.add_argument("--variants", default="cold,warm,cold_autotune0")
     p.add_argument("--timeout", type=float, default=400)
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)

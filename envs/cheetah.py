@@ -1,15 +1,17 @@
 """``CheetahRun``: the DM Control cheetah, run task.
 
 Model: ``cheetah.xml`` from the installed dm_control suite, compiled unchanged except
-for the solver iteration limits: Newton 4 iterations / 4 line-search iterations by
-default (the suite uses 100/50, MuJoCo Playground 4/8). With a handful of foot contacts
+for the solver iteration limits: Newton 4 iterations / 8 line-search iterations by
+default (as MuJoCo Playground; the suite uses 100/50). With a handful of foot contacts
 Newton converges in a few iterations, so the parity test against the suite passes at
 these limits, while MJX step time grows with them (config fields
-``solver_iterations``/``ls_iterations``). The line search almost always ends within 4
-iterations: 4/4 trajectories equal Playground's 4/8 to 1.7e-5 (median over 64 envs x 300
-random-action steps, native float64; 4/8 itself departs from 100/50 by 6.8e-2), and an
-MJX step at 2048 envs is 26 % faster on an H200 (``benchmarks/results/gpu_cheetah_solver.json``,
-test ``test_cheetah_line_search_limit``). MJX collision is limited to the 4 nearest geom
+``solver_iterations``/``ls_iterations``). On MJX-JAX the line search ends within 4
+iterations: ``ls_iterations=4`` gives the same trajectories (``tests/test_native.py``
+compares MJX-JAX at 4/4 with native at 4/8; median deviation 1.8e-6 from MJX's own 4/8 at
+2048 envs) and steps 26 % faster on an H200 (``benchmarks/results/gpu_cheetah_solver.json``),
+because under ``vmap`` MJX runs every line-search iteration. MuJoCo's C line search
+sometimes needs more than 4 (deviations up to 0.03 in 50 steps), so the default stays 8.
+MJX collision is limited to the 4 nearest geom
 pairs and 6 contact points (``max_geom_pairs``/``max_contact_points``, as Playground):
 MJX-JAX otherwise carries all 35 candidate contacts through the solver every step,
 2.6x slower on the CPU (benchmarks/NOTES.md), with the same trajectories in the parity
@@ -45,7 +47,7 @@ class CheetahConfig(core.EnvConfig):
     episode_length: int = 1000
     settle_steps: int = 200
     solver_iterations: int = 4
-    ls_iterations: int = 4
+    ls_iterations: int = 8
     max_contact_points: int = 6
     max_geom_pairs: int = 4
 

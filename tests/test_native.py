@@ -92,9 +92,13 @@ def test_native_thread_count_does_not_change_results():
 
 
 def test_native_agrees_with_mjx_jax_on_cheetah():
+    """Native at CheetahRun's defaults (Playground's 4/8 limits) against MJX-JAX with 4
+    line-search iterations, the GPU speed setting: MJX's line search ends within 4, so it is
+    the same physics (measured max obs error 1.3e-4, as MJX-JAX at 4/8; native at 4/4 would
+    not be: MuJoCo's C line search sometimes needs more, up to 0.029 here)."""
     out = {}
-    for impl in ("native", "jax"):
-        vec = wrappers.VecEnv(mjxrl.make("CheetahRun", impl=impl), 4)
+    for impl, solver in (("native", {}), ("jax", {"ls_iterations": 4})):
+        vec = wrappers.VecEnv(mjxrl.make("CheetahRun", impl=impl, **solver), 4)
         actions = jax.random.uniform(jax.random.key(1), (50, 4, 6), minval=-1, maxval=1)
 
         def run(key, actions):

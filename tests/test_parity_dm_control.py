@@ -4,8 +4,7 @@ Tolerance: MJX runs in float32 and MuJoCo in float64. With the suite's own solve
 limits (Newton 100/50) the remaining difference is float32 round-off: measured max
 8e-5 absolute on observations whose magnitude reaches 65 (joint velocities), i.e.
 ~1e-6 relative, and 4e-7 on rewards, over 120 steps from 3 random states. We allow
-1e-3 / 1e-5 (about 10x the measurement). CheetahRun's default limits (4/4; Playground's 4/8 gives the same trajectories, see
-``test_cheetah_line_search_limit``; with MJX's contact limits) leave Newton unconverged at some contact events: measured max 0.057 on
+1e-3 / 1e-5 (about 10x the measurement). CheetahRun's default limits (4/8, as Playground, with MJX's contact limits) leave Newton unconverged at some contact events: measured max 0.057 on
 observations (0.1% of their range) and 1.1e-4 on rewards; the default-settings case
 allows 0.2 / 1e-3 so that a regression in the default model still fails.
 
@@ -107,33 +106,3 @@ def test_parity_with_dm_control(env_id, domain, task, overrides, obs_tol, rew_to
         # the rollout must actually move and earn varying rewards, or the check is vacuous
         assert np.ptp(dm_obs[:, 0]) > 1e-3
 
-
-def _native_qpos(env, actions):
-    """qpos of every env after each of the given random-action steps (native, float64)."""
-
-    @jax.jit
-    def run(keys, actions):
-        start = jax.vmap(env.reset)(keys)
-        return jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a),) * 2, start, actions)[1].data.qpos
-
-    return np.asarray(run(jax.random.split(jax.random.PRNGKey(0), actions.shape[1]), actions))
-
-
-def test_cheetah_line_search_limit():
-    """CheetahRun's default 4 line-search iterations leave Playground's 4/8 trajectories
-    unchanged: the deviation must be far below what the Newton limit itself costs (4/8 vs
-    the suite's 100/50), so the faster default is the same physics as the anchor's.
-
-    Statistic: median over envs of each env's max |qpos difference| over 300 random-action
-    steps (native float64). Measured: 3.0e-5 (4/4 vs 4/8) vs 4.6e-2 (4/8 vs 100/50). The
-    median, because contacts make single envs chaotic: a difference at one contact event
-    grows to O(0.1) in a few envs under any solver change (means 0.036 vs 0.078).
-    """
-    actions = jax.random.uniform(jax.random.PRNGKey(1), (300, 16, 6), minval=-1.0, maxval=1.0)
-    qpos = {ls: _native_qpos(mjxrl.make("CheetahRun", impl="native", ls_iterations=ls), actions) for ls in (4, 8)}
-    suite = _native_qpos(mjxrl.make("CheetahRun", impl="native", **SUITE_SOLVER), actions)
-    env_dev = lambda a, b: np.median(np.abs(a - b).max(axis=(0, 2)))  # noqa: E731  median over envs
-    assert mjxrl.make("CheetahRun").config.ls_iterations == 4
-    ls_dev, newton_dev = env_dev(qpos[4], qpos[8]), env_dev(qpos[8], suite)
-    assert newton_dev > 1e-3, "the rollouts must reach contact, or the check is vacuous"
-    assert ls_dev < 1e-3 and ls_dev < 0.01 * newton_dev, (ls_dev, newton_dev)
