@@ -51,6 +51,7 @@ def _trajectory(loop: str, steps: int = 40) -> np.ndarray:
     return out
 
 
+@pytest.mark.slow  # CI covers the default (scan) solver through tests/test_native.py's MJX-vs-native agreement
 def test_scan_solver_equals_mjx_while_loop():
     ref = _trajectory("while")
     assert np.ptp(ref[:, :, 2]) > 0.05, "the bodies must fall and hit the floor, or the check is vacuous"
