@@ -68,11 +68,9 @@ class TrainConfig:
         for name in ("num_envs", "total_steps", "num_seeds", "action_repeat", "checkpoint_every_chunks", "eval_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        if min(self.iterations_per_chunk, self.eval_every_chunks, self.threads, self.devices, self.reset_pool) < 0:
-            raise ValueError(
-                "train.iterations_per_chunk, train.eval_every_chunks, train.threads, train.devices and "
-                "train.reset_pool must be >= 0"
-            )
+        for name in ("iterations_per_chunk", "eval_every_chunks", "threads", "devices", "reset_pool"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
 
 
 ALGOS = {"ppo": ppo.PPOConfig}
