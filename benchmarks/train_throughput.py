@@ -78,7 +78,7 @@ def to_brax(ppo_cfg: dict[str, Any], num_envs: int) -> dict[str, Any]:
 
 
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:
-    """``KEY=VALUE`` PPO overrides: JSON values, or bare strings such as ``matmul_precision=high``."""
+    """``KEY=VALUE`` config overrides: JSON values, or bare strings such as ``matmul_precision=high``."""
     out: dict[str, Any] = {}
     for kv in pairs:
         k, v = kv.split("=", 1)

@@ -104,8 +104,7 @@ class EnvConfig:
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
         physics.resolve_impl(self.impl)
-        if self.solver_loop not in physics.SOLVER_LOOPS:
-            raise ValueError(f"unknown solver_loop {self.solver_loop!r}; valid: {', '.join(physics.SOLVER_LOOPS)}")
+        physics.check_solver_loop(self.solver_loop)
         if self.threads < 0:
             raise ValueError(f"threads must be >= 0 (0: every available core), got {self.threads}")
 

@@ -33,9 +33,6 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from mujoco import mjx
-from mujoco.mjx._src import math as mjx_math
-from mujoco.mjx._src import solver as mjx_solver
-from mujoco.mjx._src.types import DisableBit, SolverType
 
 from mjxrl import native
 
@@ -93,6 +90,12 @@ def resolve_impl(impl: str, device: str | None = None) -> str:
     return impl
 
 
+def check_solver_loop(loop: str) -> None:
+    """Reject an unknown ``solver_loop`` (see :func:`solve`), listing the valid ones."""
+    if loop not in SOLVER_LOOPS:
+        raise ValueError(f"unknown solver_loop {loop!r}; valid: {', '.join(SOLVER_LOOPS)}")
+
+
 def load(
     mj_model: mujoco.MjModel,
     *,
@@ -117,8 +120,7 @@ def load(
     """
     if n_substeps < 1:
         raise ValueError(f"n_substeps must be >= 1, got {n_substeps}")
-    if solver_loop not in SOLVER_LOOPS:
-        raise ValueError(f"unknown solver_loop {solver_loop!r}; valid: {', '.join(SOLVER_LOOPS)}")
+    check_solver_loop(solver_loop)
     impl = resolve_impl(impl)
     supported = (mujoco.mjtIntegrator.mjINT_EULER, mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
     if mj_model.opt.integrator not in supported:
@@ -180,12 +182,16 @@ def solve(m, data: mjx.Data, loop: str = "scan") -> mjx.Data:
     drains the launch queue). ``scan`` runs exactly ``opt.iterations`` iterations, each
     simulation freezing its own solution once converged, so results equal ``mjx.solve``'s
     (same iterations, same per-simulation stop rule); ``unrolled`` also inlines them.
-    Both rely on MJX's private solver stages (mujoco is pinned in pyproject.toml; a test
-    compares them with ``mjx.solve``). On an H200 at 2048 cheetahs ``scan`` steps 6 % faster
-    than ``while`` and ``unrolled`` 3 % slower (``benchmarks/results/gpu_profile.json``).
+    Both rely on MJX's private solver stages (mujoco/mujoco-mjx are bounded to their major
+    versions in pyproject.toml; if a release moves them, this raises and names ``while``;
+    ``tests/test_physics_solver.py``, slow, compares them with ``mjx.solve``, and CI checks
+    the default through the MJX-vs-native agreement in ``tests/test_native.py``). On an H200
+    at 2048 cheetahs ``scan`` steps 6 % faster than ``while`` and ``unrolled`` 3 % slower
+    (``benchmarks/results/gpu_profile.json``).
     """
     if loop == "while" or m.opt.iterations == 1:
         return mjx.solve(m, data)
+    mjx_math, mjx_solver, DisableBit, SolverType = _mjx_solver_stages()
     qacc = data.qacc_smooth
     if not m.opt.disableflags & DisableBit.WARMSTART:
         warm = mjx_solver.Context.create(m, data.replace(qacc=data.qacc_warmstart), grad=False)
@@ -214,6 +220,22 @@ def solve(m, data: mjx.Data, loop: str = "scan") -> mjx.Data:
     ctx = mjx_solver.Context.create(m, data)
     ctx, _ = jax.lax.scan(iteration, ctx, None, length=int(m.opt.iterations), unroll=loop == "unrolled")
     return data.tree_replace({"qfrc_constraint": ctx.qfrc_constraint, "qacc": ctx.qacc, "_impl.efc_force": ctx.efc_force})
+
+
+def _mjx_solver_stages():
+    try:
+        from mujoco.mjx._src import math as mjx_math
+        from mujoco.mjx._src import solver as mjx_solver
+        from mujoco.mjx._src.types import DisableBit, SolverType
+
+        for name in ("Context", "_rescale", "_linesearch", "_update_constraint", "_update_gradient"):
+            getattr(mjx_solver, name)
+    except (ImportError, AttributeError) as e:
+        raise RuntimeError(
+            f"this MJX version lacks the solver stages solver_loop='scan'/'unrolled' use ({e}); "
+            "set env.solver_loop='while' (mjx.solve) or install a mujoco-mjx 3.x release"
+        ) from e
+    return mjx_math, mjx_solver, DisableBit, SolverType
 
 
 def _mjx_inputs(data, fields: Mapping[str, jax.Array]):
