@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override")
     args = p.parse_args(argv)
     base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.gpu_profile"] + sys.argv[1:]),
-            "num_envs": args.envs}
+            "num_envs": args.envs, "xla_flags": os.environ.get("XLA_FLAGS", "")}
     rows = []
     print(f"{'case':14s} {'steps/s':>12} {'busy':>6} {'ops/step':>9} {'copies':>7}  top op")
     for case in args.cases.split(","):

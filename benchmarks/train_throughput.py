@@ -241,6 +241,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
 
     impl = physics.resolve_impl(impl)
     base = {"device": device_name(), "versions": versions(), "command": " ".join(sys.argv), "impl": impl,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "env_overrides": dict(env_over or {}), "train_overrides": dict(train_over or {})}
     if impl == "native":
         from mjxrl import native

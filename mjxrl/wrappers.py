@@ -3,7 +3,9 @@
 Auto-reset keeps the pre-reset observation in ``final_obs`` so that truncated steps
 bootstrap from the true next state. Resets are real resets (fresh keys), computed only
 when some env in the batch finished (a ``lax.cond`` outside the vmap), so a batch whose
-episodes all end together (fixed-length tasks) pays for a reset once per episode.
+episodes all end together (fixed-length tasks) pays for a reset once per episode. With a
+reset pool (``VecEnv(reset_pool=k)``) a restart is a per-env select from pooled starts,
+with no branch at all.
 An env whose physics produced NaN/inf is reset, reported as terminated with zero
 reward, and counted in ``stats.nan_reset`` instead of poisoning the batch.
 """
@@ -245,16 +247,24 @@ class VecEnv:
         stats = self._update_stats(state.stats, stepped, done, bad)
         final_obs = stepped.obs
 
-        def do_reset(s):
-            keys = jax.vmap(lambda k: jax.random.split(k)[1])(s.key)
-            if not self.reset_pool:
-                return _where(done, jax.vmap(self.env.reset)(keys), s)
-            return _where(done, self._from_pool(state.starts, keys), s)
+        def restart_keys(s):
+            return jax.vmap(lambda k: jax.random.split(k)[1])(s.key)
 
-        any_done = jnp.any(done).astype(jnp.int32)
-        for name in axis_names:
-            any_done = jax.lax.pmax(any_done, name)
-        after = jax.lax.cond(any_done > 0, do_reset, lambda s: s, stepped)
+        if self.reset_pool:
+            # a restart is a gather from the pool: cheap enough to select every step, which
+            # keeps the step free of a data-dependent branch (on a GPU a cond's predicate is
+            # read back by the host, draining the launch queue once per env step)
+            after = _where(done, self._from_pool(state.starts, restart_keys(stepped)), stepped)
+        else:
+            any_done = jnp.any(done).astype(jnp.int32)
+            for name in axis_names:
+                any_done = jax.lax.pmax(any_done, name)
+            after = jax.lax.cond(
+                any_done > 0,
+                lambda s: _where(done, jax.vmap(self.env.reset)(restart_keys(s)), s),
+                lambda s: s,
+                stepped,
+            )
         # the transition's reward/flags belong to the step just taken, not to the reset
         after = after.replace(reward=stepped.reward, terminated=stepped.terminated, truncated=stepped.truncated)
         return after.replace(final_obs=final_obs, stats=stats, starts=state.starts)

@@ -102,6 +102,16 @@ def test_reset_pool_restarts_from_pooled_starts_with_fresh_keys():
         wrappers.VecEnv(env, 4, reset_pool=-1)
 
 
+def test_reset_pool_step_has_no_branch():
+    """Pooled restarts are a select: no data-dependent cond (a host sync per step on a GPU)."""
+    env = mjxrl.make("PointMassEasy", **SMALL_ENV)
+    action = jnp.zeros((4, env.action_size))
+    for pool, branches in ((0, True), (3, False)):
+        vec = wrappers.VecEnv(env, 4, reset_pool=pool)
+        jaxpr = str(jax.make_jaxpr(vec.step)(vec.reset(jax.random.key(0)), action))
+        assert ("cond[" in jaxpr) == branches, f"reset_pool={pool}"
+
+
 def test_action_repeat_sums_rewards_and_shortens_episodes():
     env = mjxrl.make("PointMassEasy", **{**SMALL_ENV, "episode_length": 6})
     rep = wrappers.ActionRepeat(env, 3)
