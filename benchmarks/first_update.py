@@ -32,7 +32,8 @@ def child(args: argparse.Namespace) -> None:
 
     t_call = time.time()
     ppo = fit_batch(dict(PLAYGROUND_PPO), args.envs) | parse_overrides(args.set)
-    r = ours_ppo_rate(args.envs, ppo, chunks=1, env_over=parse_overrides(args.env_set))
+    r = ours_ppo_rate(args.envs, ppo, chunks=1, env_over=parse_overrides(args.env_set),
+                      train_over=parse_overrides(args.train_set))
     print("RESULT " + json.dumps({"import_s": t_call - t0, "compile_s": r["compile_s"],
                                   "time_to_first_update_s": t_call - t0 + r["time_to_first_update_s"],
                                   "steady_steps_per_s": r["steps_per_s"], "device": str(jax.devices()[0])}), flush=True)
@@ -46,6 +47,8 @@ def launch(extra_env: dict[str, str], args: argparse.Namespace) -> dict:
         cmd += ["--set", kv]
     for kv in args.env_set:
         cmd += ["--env-set", kv]
+    for kv in args.train_set:
+        cmd += ["--train-set", kv]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
     lines = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")]
     if res.returncode or not lines:
@@ -60,6 +63,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--envs", type=int, default=2048)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override")
     p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE", help="CheetahRun config override")
+    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE", help="train config override")
     p.add_argument("--variants", default="cold,warm,cold_autotune0")
     p.add_argument("--timeout", type=float, default=400)
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -79,7 +83,8 @@ def main(argv: list[str] | None = None) -> None:
     }
     rows = []
     for name in args.variants.split(","):
-        r = dict(variant=name, num_envs=args.envs, ppo_overrides=args.set, command=" ".join(sys.argv),
+        r = dict(variant=name, num_envs=args.envs, ppo_overrides=args.set, env_overrides=args.env_set,
+                 train_overrides=args.train_set, command=" ".join(sys.argv),
                  versions=versions(), **launch(variants[name], args))
         rows.append(r)
         print(f"{name:15s} first update {r.get('time_to_first_update_s', float('nan')):7.1f} s  compile "

@@ -9,12 +9,16 @@ A low busy fraction means the step is bound by launches and host syncs, not by t
 Cases (``--cases``):
   * ``raw:<loop>``: ``--steps`` raw env steps at ``--envs`` with the solver loop ``<loop>``
     (``while`` = MJX's early-exit loop, ``scan`` = fixed trip count, see ``physics.solve``);
-  * ``ppo:<loop>``: one PPO iteration with Playground's CheetahRun config (``--set`` overrides).
+  * ``ppo:<loop>``: one PPO iteration with Playground's CheetahRun config (``--set`` overrides);
+  * ``update:<loop>``: the update of that iteration alone (``ppo.update`` on one rollout's batch).
+
+``--env-set`` / ``--train-set`` override the env and train configs (``ls_iterations=4``,
+``reset_pool=4``). Ops are also summed by kind (GEMMs, copies, the rest).
 
 Usage (device)::
 
     python -m benchmarks.gpu_profile --out $OUT/gpu_profile.json --trace-dir $OUT/traces \\
-        --cases raw:while,raw:scan,ppo:scan --set matmul_precision=high
+        --cases raw:while,raw:scan,ppo:scan,update:scan --set matmul_precision=high
 """
 
 from __future__ import annotations
@@ -49,7 +53,7 @@ def _union_length(intervals: list[tuple[float, float]]) -> float:
     return total
 
 
-def summarise_trace(trace_dir: str, top: int = 12) -> dict[str, Any]:
+def summarise_trace(trace_dir: str, top: int = 25) -> dict[str, Any]:
     """Reduce the newest Perfetto trace under ``trace_dir`` to the numbers in the module docstring."""
     path = sorted(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True), key=os.path.getmtime)[-1]
     with gzip.open(path) as f:
@@ -66,6 +70,13 @@ def summarise_trace(trace_dir: str, top: int = 12) -> dict[str, Any]:
     for e in ops:
         per_name[e["name"]].append(e["dur"])
     copies = [e for e in ops if "memcpy" in e["name"].lower() or "MemcpyD2H" in e["name"] or "MemcpyH2D" in e["name"]]
+    gemms = [e for e in ops if any(t in e["name"].lower() for t in ("gemm", "xmma", "cutlass", "cublas"))]
+    by_kind = {
+        "gemm": {"count": len(gemms), "total_ms": sum(e["dur"] for e in gemms) * 1e-3},
+        "copy": {"count": len(copies), "total_ms": sum(e["dur"] for e in copies) * 1e-3},
+    }
+    by_kind["other"] = {"count": len(ops) - len(gemms) - len(copies),
+                        "total_ms": sum(e["dur"] for e in ops) * 1e-3 - by_kind["gemm"]["total_ms"] - by_kind["copy"]["total_ms"]}
     ranked = sorted(per_name.items(), key=lambda kv: -sum(kv[1]))[:top]
     return {
         "trace": os.path.relpath(path, trace_dir),
@@ -74,6 +85,7 @@ def summarise_trace(trace_dir: str, top: int = 12) -> dict[str, Any]:
         "busy_fraction": busy_us / span_us if span_us else 0.0,
         "device_ops": len(ops),
         "copies": len(copies),
+        "by_kind": by_kind,
         "top_ops": [{"name": n[:120], "count": len(d), "total_ms": sum(d) * 1e-3} for n, d in ranked],
     }
 
@@ -88,19 +100,23 @@ def _traced(fn, trace_dir: str) -> tuple[float, dict[str, Any]]:
     return wall, summarise_trace(trace_dir)
 
 
-def profile_raw(loop: str, num_envs: int, steps: int, trace_dir: str) -> dict[str, Any]:
+def profile_raw(loop: str, num_envs: int, steps: int, trace_dir: str, env_over: dict[str, Any]) -> dict[str, Any]:
     """Raw env steps with the given solver loop."""
-    run, compile_s = raw_step_runner(num_envs, steps, env_over={"solver_loop": loop})
+    run, compile_s = raw_step_runner(num_envs, steps, env_over={**env_over, "solver_loop": loop})
     untraced = run()
     wall, summary = _traced(run, trace_dir)
     return dict(summary, compile_s=compile_s, untraced_s=untraced, traced_wall_s=wall,
                 steps_per_s=num_envs * steps / untraced, ops_per_env_step=summary.get("device_ops", 0) / steps)
 
 
-def profile_ppo(loop: str, num_envs: int, ppo_over: dict[str, Any], trace_dir: str) -> dict[str, Any]:
-    """One PPO iteration (rollout + update) of Playground's config."""
+def profile_ppo(loop: str, num_envs: int, ppo_over: dict[str, Any], trace_dir: str, env_over: dict[str, Any],
+                train_over: dict[str, Any], update_only: bool = False) -> dict[str, Any]:
+    """One PPO iteration (rollout + update) of Playground's config, or its update alone."""
     ppo_cfg = fit_batch(dict(PLAYGROUND_PPO), num_envs) | ppo_over
-    setup, state, chunk, compile_s = compiled_chunk(num_envs, ppo_cfg, env_over={"solver_loop": loop})
+    setup, state, chunk, compile_s = compiled_chunk(num_envs, ppo_cfg, env_over={**env_over, "solver_loop": loop},
+                                                    train_over=train_over)
+    if update_only:
+        return _profile_update(setup, _block(chunk(state))[0], trace_dir, dict(ppo_overrides=ppo_over, chunk_compile_s=compile_s))
     box = [_block(chunk(state))[0]]
 
     def once():
@@ -114,6 +130,31 @@ def profile_ppo(loop: str, num_envs: int, ppo_over: dict[str, Any], trace_dir: s
                 steps_per_s=setup.steps_per_iteration / untraced, ppo_overrides=ppo_over)
 
 
+def _profile_update(setup, state, trace_dir: str, extra: dict[str, Any]) -> dict[str, Any]:
+    from mjxrl import loops
+    from mjxrl.algos import ppo
+
+    pc = setup.config.ppo
+    batch = _block(jax.jit(lambda ts: loops._rollout(setup, ts, ())[0])(state))  # noqa: SLF001
+    t = time.perf_counter()
+    update = jax.jit(lambda learner, b: ppo.update(learner, b, pc, setup.env.action_size)).lower(state.learner, batch).compile()
+    compile_s = time.perf_counter() - t
+    _block(update(state.learner, batch))
+
+    def once():
+        _block(update(state.learner, batch))
+
+    t = time.perf_counter()
+    once()
+    untraced = time.perf_counter() - t
+    wall, summary = _traced(once, trace_dir)
+    minibatch_steps = pc.num_updates_per_batch * pc.num_minibatches
+    return dict(summary, compile_s=compile_s, untraced_s=untraced, traced_wall_s=wall,
+                steps_per_s=setup.steps_per_iteration / untraced, minibatch_steps=minibatch_steps,
+                ms_per_minibatch_step=untraced * 1e3 / minibatch_steps,
+                ops_per_minibatch_step=summary.get("device_ops", 0) / minibatch_steps, **extra)
+
+
 def main(argv: list[str] | None = None) -> None:
     """CLI: see the module docstring."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -123,9 +164,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--envs", type=int, default=2048)
     p.add_argument("--steps", type=int, default=30, help="raw env steps per traced call")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override")
+    p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE", help="CheetahRun config override")
+    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE", help="train config override")
+    p.add_argument("--top", type=int, default=12, help="heaviest ops listed per case")
     args = p.parse_args(argv)
+    env_over, train_over = parse_overrides(args.env_set), parse_overrides(args.train_set)
     base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.gpu_profile"] + sys.argv[1:]),
-            "num_envs": args.envs, "xla_flags": os.environ.get("XLA_FLAGS", "")}
+            "num_envs": args.envs, "xla_flags": os.environ.get("XLA_FLAGS", ""), "env_overrides": env_over,
+            "train_overrides": train_over}
     rows = []
     print(f"{'case':14s} {'steps/s':>12} {'busy':>6} {'ops/step':>9} {'copies':>7}  top op")
     for case in args.cases.split(","):
@@ -133,11 +179,11 @@ def main(argv: list[str] | None = None) -> None:
         loop = loop or "while"
         trace_dir = os.path.join(args.trace_dir, f"{kind}_{loop}")
         if kind == "raw":
-            r = profile_raw(loop, args.envs, args.steps, trace_dir)
-        elif kind == "ppo":
-            r = profile_ppo(loop, args.envs, parse_overrides(args.set), trace_dir)
+            r = profile_raw(loop, args.envs, args.steps, trace_dir, env_over)
+        elif kind in ("ppo", "update"):
+            r = profile_ppo(loop, args.envs, parse_overrides(args.set), trace_dir, env_over, train_over, kind == "update")
         else:
-            raise SystemExit(f"unknown case kind {kind!r} in {case!r}; valid: raw:<loop>, ppo:<loop>")
+            raise SystemExit(f"unknown case kind {kind!r} in {case!r}; valid: raw:<loop>, ppo:<loop>, update:<loop>")
         rows.append(dict(base, case=case, **r))
         _write(args.out, rows)
         top = r.get("top_ops", [{}])[0].get("name", r.get("error", "?"))[:40]

@@ -35,12 +35,13 @@ from mjxrl import loops
 
 
 def ours_time_to_return(target: float, num_envs: int, max_steps: int, eval_every: int, ppo_cfg: dict, impl: str,
-                        seed: int = 0, env_over: dict[str, Any] | None = None) -> dict[str, Any]:
+                        seed: int = 0, env_over: dict[str, Any] | None = None,
+                        train_over: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train until the evaluation return reaches ``target`` (or ``max_steps``)."""
     t0 = time.perf_counter()
     cfg = loops.make_config(
         {"env_id": "CheetahRun", "num_envs": num_envs, "total_steps": max_steps, "eval_envs": 32, "impl": impl,
-         "eval_at_end": False, "seed": seed},
+         "eval_at_end": False, "seed": seed, **(train_over or {})},
         ppo_cfg,
         env_over,
     )
@@ -111,16 +112,20 @@ def main(argv: list[str] | None = None) -> None:
                    help="Playground's CheetahRun PPO config on both sides (the GPU comparison) instead of the CPU-sized one")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override (both sides)")
     p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE", help="CheetahRun config override, ours only")
+    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="mjxrl train config override, ours only (reset_pool=4, ...)")
     args = p.parse_args(argv)
     ppo_cfg = fit_batch(dict(PLAYGROUND_PPO if args.playground_config else CPU_PPO), args.num_envs) | parse_overrides(args.set)
     base = {"device": device_name(), "versions": versions(), "num_envs": args.num_envs, "target": args.target,
-            "command": " ".join(["python -m benchmarks.time_to_return"] + sys.argv[1:]), "env_overrides": args.env_set}
+            "command": " ".join(["python -m benchmarks.time_to_return"] + sys.argv[1:]), "env_overrides": args.env_set,
+            "train_overrides": args.train_set}
     print(f"device: {base['device']}")
     seeds = [int(x) for x in args.seeds.split(",")]
     runs = []
     for seed in seeds:
         runs.append(dict(ours_time_to_return(args.target, args.num_envs, args.max_steps, args.eval_every, ppo_cfg, args.impl,
-                                             seed, parse_overrides(args.env_set)), seed=seed))
+                                             seed, parse_overrides(args.env_set), parse_overrides(args.train_set)),
+                         seed=seed))
         _write(args.out, [dict(base, kind="time_to_return", ours_seeds=runs)])
     ours = runs[0]
     row = dict(base, kind="time_to_return", impl=ours["config"]["impl"], ours=ours)
