@@ -47,10 +47,42 @@ def _train_parser(sub) -> None:
         help="override any config field: train.<field>, ppo.<field> or env.<field> (e.g. ppo.learning_rate=1e-3)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument(
+        "--compile-cache",
+        default=None,
+        metavar="DIR",
+        help="JAX persistent compilation cache: a rerun of the same config skips XLA compilation "
+        f"(default: $MJXRL_COMPILE_CACHE, else {DEFAULT_COMPILE_CACHE}; 'none' turns it off; "
+        "$JAX_COMPILATION_CACHE_DIR, when set, wins; programs that call native physics are not cached by JAX)",
+    )
+
+
+DEFAULT_COMPILE_CACHE = "~/.cache/mjxrl/jax"
+
+
+def enable_compile_cache(arg: str | None) -> str | None:
+    """Point JAX's persistent compilation cache at ``arg`` (see ``--compile-cache``); the folder used, or None."""
+    import os
+
+    import jax
+
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):  # the user's JAX setting already applies
+        return os.environ["JAX_COMPILATION_CACHE_DIR"]
+    path = arg if arg is not None else os.environ.get("MJXRL_COMPILE_CACHE", DEFAULT_COMPILE_CACHE)
+    if path.strip().lower() in ("", "none", "off"):
+        return None
+    path = os.path.expanduser(path)
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    # programs that compile in under a second are not worth a cache entry
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path
 
 
 def _cmd_train(args) -> int:
     from mjxrl import loops
+
+    enable_compile_cache(args.compile_cache)
 
     flags = {
         "algo": args.algo,

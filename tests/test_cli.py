@@ -38,7 +38,7 @@ def test_train_then_eval(tmp_path, capsys):
     sets += [f"train.iterations_per_chunk={SMALL_TRAIN['iterations_per_chunk']}", "train.eval_envs=4"]
     args = ["train", "PointMassEasy", "--num-envs", "8", "--total-steps", "640", "--seeds", "2", "--out", str(tmp_path)]
     args += sum((["--set", s] for s in sets), [])
-    assert cli.main(args + ["--quiet"]) == 0
+    assert cli.main(args + ["--quiet", "--compile-cache", "none"]) == 0
     for name in ("config.json", "metrics.csv", "curve.png"):
         assert (tmp_path / name).exists(), name
     assert list((tmp_path / "tb").iterdir()), "TensorBoard events written"
@@ -50,3 +50,21 @@ def test_train_then_eval(tmp_path, capsys):
     assert cli.main(["eval", str(tmp_path), "--episodes", "4"]) == 0
     out = capsys.readouterr().out
     assert out.count("return mean") == 2
+
+
+def test_compile_cache_flag(tmp_path, monkeypatch):
+    import jax
+
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    monkeypatch.setenv("MJXRL_COMPILE_CACHE", "none")
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        assert cli.enable_compile_cache(None) is None, "$MJXRL_COMPILE_CACHE=none turns the default off"
+        assert jax.config.jax_compilation_cache_dir == before
+        target = tmp_path / "cache"
+        assert cli.enable_compile_cache(str(target)) == str(target)
+        assert target.is_dir() and jax.config.jax_compilation_cache_dir == str(target)
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "theirs"))
+        assert cli.enable_compile_cache(str(target)) == str(tmp_path / "theirs"), "JAX's own setting wins"
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
