@@ -8,14 +8,18 @@
 #   learning: mjxrl PPO with Playground's config for 20M env steps over 3 seeds;
 #   first:    time to the first update, cold / with a warm persistent cache (VARIANTS);
 #   profile:  a jax.profiler trace of one PPO update (benchmarks/gpu_profile.py).
-# TRAIN_SET (default reset_pool=4) is passed to every stage as --train-set.
+# TRAIN_SET (default reset_pool=4) is passed to every stage as --train-set, PPO_SET (default none;
+# e.g. "advantages=minibatch", Brax's GAE timing) as --set, ENV_SET (default ls_iterations=4; add
+# eulerdamp=False for Playground's exact cheetah model) as --env-set.
 #   bash benchmarks/prepare_gpu_carry.sh, then run with carry [".whl", ".whl_extra"] and
 #   command: STAGES=train bash benchmarks/run_gpu_issue8.sh
 set -euo pipefail
 source benchmarks/device_env.sh
 out=${OUT:-/tmp}
 stages=${STAGES:-train,learning,first}
-ours=(--set matmul_precision=high --env-set ls_iterations=4)
+ours=(--set matmul_precision=high)
+for kv in ${PPO_SET-}; do ours+=(--set "$kv"); done
+for kv in ${ENV_SET-ls_iterations=4}; do ours+=(--env-set "$kv"); done
 for kv in ${TRAIN_SET-reset_pool=4}; do ours+=(--train-set "$kv"); done
 quiet() { grep --line-buffered -v Warning; }
 if [[ $stages == *train* ]]; then

@@ -170,18 +170,19 @@ def raw_step_runner(num_envs: int, steps: int, impl: str = "jax", threads: int =
 
 
 def ours_raw_step_rate(num_envs: int, steps: int = 1000, seed: int = 0, impl: str = "jax",
-                       env_over: dict[str, Any] | None = None) -> dict[str, float]:
-    """mjxrl CheetahRun stepped exactly like :func:`benchmarks.anchor.anchor_raw_step_rate`."""
-    run, compile_s = raw_step_runner(num_envs, steps, impl, seed=seed, env_over=env_over)
+                       env_over: dict[str, Any] | None = None, env_id: str = "CheetahRun") -> dict[str, float]:
+    """mjxrl's env stepped exactly like :func:`benchmarks.anchor.anchor_raw_step_rate`."""
+    run, compile_s = raw_step_runner(num_envs, steps, impl, seed=seed, env_id=env_id, env_over=env_over)
     run_s = run()
     return {"steps_per_s": num_envs * steps / run_s, "compile_s": compile_s, "run_s": run_s}
 
 
 def compiled_chunk(num_envs: int, ppo_cfg: dict[str, Any], iterations_per_chunk: int = 1, impl: str = "jax",
-                   env_over: dict[str, Any] | None = None, train_over: dict[str, Any] | None = None):
-    """mjxrl's CheetahRun training chunk, built and compiled: ``(setup, state, chunk, compile_s)``."""
+                   env_over: dict[str, Any] | None = None, train_over: dict[str, Any] | None = None,
+                   env_id: str = "CheetahRun"):
+    """mjxrl's training chunk on ``env_id``, built and compiled: ``(setup, state, chunk, compile_s)``."""
     cfg = loops.make_config(
-        {"env_id": "CheetahRun", "num_envs": num_envs, "iterations_per_chunk": iterations_per_chunk, "impl": impl,
+        {"env_id": env_id, "num_envs": num_envs, "iterations_per_chunk": iterations_per_chunk, "impl": impl,
          "total_steps": 10**12, **(train_over or {})},
         ppo_cfg,
         env_over,
@@ -195,10 +196,11 @@ def compiled_chunk(num_envs: int, ppo_cfg: dict[str, Any], iterations_per_chunk:
 
 def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, iterations_per_chunk: int = 1,
                   impl: str = "jax", env_over: dict[str, Any] | None = None,
-                  train_over: dict[str, Any] | None = None) -> dict[str, float]:
+                  train_over: dict[str, Any] | None = None, env_id: str = "CheetahRun") -> dict[str, float]:
     """Steady-state env steps/s of mjxrl's training loop and time to the first update."""
     t_start = time.perf_counter()
-    setup, state, chunk, compile_s = compiled_chunk(num_envs, ppo_cfg, iterations_per_chunk, impl, env_over, train_over)
+    setup, state, chunk, compile_s = compiled_chunk(num_envs, ppo_cfg, iterations_per_chunk, impl, env_over, train_over,
+                                                    env_id)
     state, m = _block(chunk(state))
     first_update_s = time.perf_counter() - t_start
     t = time.perf_counter()
@@ -228,11 +230,16 @@ def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, itera
 def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], anchor: bool, ppo_chunks: int,
         anchor_evals: int, raw_steps: int, out: str | None = None, impl: str = "jax",
         anchor_precision: str = "default", env_over: dict[str, Any] | None = None,
-        train_over: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+        train_over: dict[str, Any] | None = None, env_id: str = "CheetahRun") -> list[dict[str, Any]]:
     """Measure every row (PPO rows first); anchor and ours side by side per env count.
+
+    ``env_id`` other than CheetahRun (FetchPush, HandReach, ...): ours only (no anchor exists);
+    the table is then training rate against the same env's raw-step rate.
 
     With ``out``, the JSON is rewritten after every row so a run cut short keeps what it measured.
     """
+    if anchor and env_id != "CheetahRun":
+        raise SystemExit(f"the anchor (Playground + Brax PPO) exists for CheetahRun only, not {env_id}; pass --no-anchor")
     if anchor:
         from benchmarks import anchor as anchor_mod
 
@@ -240,7 +247,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
     from mjxrl import physics
 
     impl = physics.resolve_impl(impl)
-    base = {"device": device_name(), "versions": versions(), "command": " ".join(sys.argv), "impl": impl,
+    base = {"device": device_name(), "versions": versions(), "command": " ".join(sys.argv), "impl": impl, "env_id": env_id,
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "env_overrides": dict(env_over or {}), "train_overrides": dict(train_over or {})}
     if impl == "native":
@@ -257,7 +264,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
 
     for n in ppo_envs:
         ppo_cfg = fit_batch(ppo_cfg, n)
-        ours = ours_ppo_rate(n, ppo_cfg, ppo_chunks, impl=impl, env_over=env_over, train_over=train_over)
+        ours = ours_ppo_rate(n, ppo_cfg, ppo_chunks, impl=impl, env_over=env_over, train_over=train_over, env_id=env_id)
         print(f"  ours at {n} envs: {ours['steps_per_s']:,.0f} steps/s ({ours['measured_steps']:,} timed steps)", flush=True)
         ref = None
         if anchor:
@@ -273,7 +280,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
             ref = {k: v for k, v in ref.items() if k != "curve"} | {"curve": ref.get("curve")}
         emit(_row(base, "ppo_train", n, ours, ref, ppo_cfg))
     for n in raw_envs:
-        ours = ours_raw_step_rate(n, raw_steps, impl=impl, env_over=env_over)
+        ours = ours_raw_step_rate(n, raw_steps, impl=impl, env_over=env_over, env_id=env_id)
         ref = anchor_mod.anchor_raw_step_rate(n, raw_steps) if anchor else None
         emit(_row(base, "raw_step", n, ours, ref))
     return rows
@@ -317,6 +324,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--playground-config", dest="cpu_config", action="store_false",
                    help="Playground's own (GPU-sized) PPO config on both sides, also on a CPU")
     p.add_argument("--no-anchor", action="store_true", help="skip the Playground/Brax side")
+    p.add_argument("--env-id", default="CheetahRun",
+                   help="mjxrl env (the anchor exists for CheetahRun only: other envs need --no-anchor)")
     p.add_argument("--anchor-precision", default="default", choices=["default", "high", "highest"],
                    help="matmul precision of the anchor's process-wide default (Brax's own: default)")
     p.add_argument("--impl", default="jax", help="mjxrl physics backend for our side: jax | native | auto")
@@ -334,7 +343,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{'kind':10s} {'envs':>7}  {'ours steps/s':>12}  {'anchor':>12}  {'ratio':>7}")
     rows = run(ints(args.raw_envs), ints(args.ppo_envs), ppo_cfg, not args.no_anchor, args.ppo_chunks, args.anchor_evals,
                args.raw_steps, args.out, args.impl, args.anchor_precision, parse_overrides(args.env_set),
-               parse_overrides(args.train_set))
+               parse_overrides(args.train_set), args.env_id)
     _write(args.out, rows)
     print(f"wrote {args.out}")
 

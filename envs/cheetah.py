@@ -25,6 +25,8 @@ Task (as ``dm_control.suite.cheetah.run``):
     after the step (dm_control's legacy step keeps derived fields current).
   * reset: limited joints uniform in their ranges, then ``settle_steps`` (200)
     zero-control steps, time reset to 0.
+
+``eulerdamp=False`` compiles Playground's variant of the model (implicit joint damping off).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import mujoco
 
 from mjxrl import core, physics, rewards
 from mjxrl.envs import dm_suite
@@ -50,6 +53,9 @@ class CheetahConfig(core.EnvConfig):
     ls_iterations: int = 8
     max_contact_points: int = 6
     max_geom_pairs: int = 4
+    # False: no implicit damping in the Euler integrator, as Playground's own cheetah.xml
+    # (<flag eulerdamp="disable"/>): the anchor's exact model. True keeps dm_control's.
+    eulerdamp: bool = True
 
     def validate(self) -> None:
         super().validate()
@@ -65,6 +71,8 @@ class CheetahRun(core.Env):
         spec = dm_suite.load_suite_spec("cheetah.xml")
         dm_suite.set_solver(spec, config.solver_iterations, config.ls_iterations)
         dm_suite.limit_contacts(spec, config.max_contact_points, config.max_geom_pairs)
+        if not config.eulerdamp:
+            spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
         mj_model = spec.compile()
         self.physics = physics.load(mj_model, n_substeps=1, **config.physics_options(), fields=("sensordata",))
         limited = mj_model.jnt_limited.astype(bool)

@@ -127,3 +127,19 @@ def test_action_repeat_sums_rewards_and_shortens_episodes():
     np.testing.assert_allclose(s_rep.obs["state"], s.obs["state"], atol=1e-6)
     np.testing.assert_allclose(float(s_rep.reward), total, rtol=1e-5, atol=1e-7)
     assert int(s_rep.t) == 3
+
+
+def test_cheetah_eulerdamp_off_is_playgrounds_model():
+    """``eulerdamp=False`` compiles Playground's cheetah (implicit damping off), which moves differently."""
+    import mujoco
+
+    finals = {}
+    for flag in (True, False):
+        env = mjxrl.make("CheetahRun", impl="native", eulerdamp=flag, settle_steps=0)
+        disabled = bool(env.physics.mj_model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+        assert disabled == (not flag)
+        state = env.reset(jax.random.key(0))
+        for _ in range(30):
+            state = env.step(state, jnp.ones(env.action_size))
+        finals[flag] = np.asarray(state.obs["state"])
+    assert not np.allclose(finals[True], finals[False], atol=1e-4)

@@ -1,4 +1,4 @@
-"""PPO learns PointMassEasy (MLP and LSTM policies) within a CPU-minute budget, fixed seeds."""
+"""PPO learns PointMassEasy (MLP and LSTM policies; advantages per batch or per minibatch) within a CPU-minute budget, fixed seeds."""
 
 from __future__ import annotations
 
@@ -30,9 +30,14 @@ def _learn(ppo_over, steps):
     return rets
 
 
-@pytest.mark.parametrize("ppo_over", [{}, {"recurrent": True, "lstm_size": 32}], ids=["mlp", "lstm"])
-def test_ppo_learns_point_mass(ppo_over):
-    rets = _learn(ppo_over, 1_200_000)
+@pytest.mark.parametrize(
+    "ppo_over,steps",
+    # minibatch advantages (seed 0): past 150 after ~400K steps, ~320 at 700K
+    [({}, 1_200_000), ({"recurrent": True, "lstm_size": 32}, 1_200_000), ({"advantages": "minibatch"}, 700_000)],
+    ids=["mlp", "lstm", "mlp-minibatch-advantages"],
+)
+def test_ppo_learns_point_mass(ppo_over, steps):
+    rets = _learn(ppo_over, steps)
     first, last = np.mean(rets[:2]), np.mean(rets[-3:])
     # random policy: ~1 per 500-step episode (the target is 1.5 cm wide); reaching it and
     # holding it earns up to ~450 (seed 0, MLP: ~370 after 1M steps)

@@ -59,6 +59,12 @@ class PPOConfig:
     value_clipping: float = 0.0
     value_cost: float = 0.5
     normalize_advantage: bool = True
+    # when GAE advantages and value targets are computed: "batch" once per update with the
+    # critic of the rollout (normalised over the batch); "minibatch" at every minibatch step
+    # with the current critic (normalised per minibatch), as Brax PPO does: the critic then
+    # gets a fresh lambda-return backup every step instead of one per update, which matters
+    # at long horizons (discount 0.995) with few updates
+    advantages: Literal["batch", "minibatch"] = "batch"
     normalize_observations: bool = True
     max_grad_norm: float = 1.0
     policy_hidden: tuple[int, ...] = (64, 64)
@@ -96,6 +102,8 @@ class PPOConfig:
         if self.learning_rate <= 0:
             raise ValueError(f"ppo.learning_rate must be > 0, got {self.learning_rate}")
         nets.activation(self.activation)
+        if self.advantages not in ("batch", "minibatch"):
+            raise ValueError(f"ppo.advantages must be 'batch' or 'minibatch', got {self.advantages!r}")
         if self.matmul_precision not in ("highest", "high", "default"):
             raise ValueError(f"ppo.matmul_precision must be one of highest, high, default; got {self.matmul_precision!r}")
 
@@ -246,12 +254,14 @@ def gae(
     done: jax.Array,
     discount: float,
     lam: float,
+    unroll: bool = False,
 ) -> tuple[jax.Array, jax.Array]:
     """Generalised advantage estimation over the last (time) axis.
 
     ``next_value[t]`` is the value of the state reached by step t (from ``final_obs``);
     terminated steps do not bootstrap; traces stop at every episode end ``done``.
-    Returns (advantages, value targets).
+    Returns (advantages, value targets). ``unroll``: unroll the time loop (short
+    sequences inside a minibatch step: one fused kernel instead of a loop per step).
     """
     not_term = 1.0 - terminated.astype(value.dtype)
     not_done = 1.0 - done.astype(value.dtype)
@@ -263,7 +273,7 @@ def gae(
         return acc, acc
 
     xs = (jnp.moveaxis(delta, -1, 0), jnp.moveaxis(not_done, -1, 0))
-    _, adv = jax.lax.scan(body, jnp.zeros(delta.shape[:-1]), xs, reverse=True)
+    _, adv = jax.lax.scan(body, jnp.zeros(delta.shape[:-1]), xs, reverse=True, unroll=unroll)
     adv = jnp.moveaxis(adv, 0, -1)
     return adv, adv + value
 
@@ -284,7 +294,36 @@ def _replay_policy(params, state, config, action_size, batch: Transition):
     return jnp.swapaxes(mean, 0, 1), jnp.swapaxes(std, 0, 1)
 
 
-def _loss(params, state, config, action_size, batch, adv, targets, old_value, old_mean, old_std):
+def _normalised(adv: jax.Array) -> jax.Array:
+    return (adv - adv.mean()) / (adv.std() + 1e-8)
+
+
+def _fresh_advantages(params, state, config, batch: Transition, value, reward, old_next_value):
+    """GAE with the current critic on one minibatch of ``[S, T]`` sequences (``advantages="minibatch"``).
+
+    The next state's value is the current critic's: the next step's value, or at the last
+    step that of ``final_obs``. Where an episode ended mid-sequence, the next step is a
+    reset, so the end state's value is the rollout critic's (``old_next_value``): the
+    current one would cost a second critic pass over every ``final_obs`` for ~1/1000 of
+    the steps.
+    """
+    v = jax.lax.stop_gradient(value)
+    last_obs = jax.tree.map(lambda x: x[:, -1], batch.final_obs)
+    last = jax.lax.stop_gradient(_value(params, state, config, last_obs))
+    done = batch.terminated | batch.truncated
+    next_v = jnp.where(done, old_next_value, jnp.concatenate([v[:, 1:], last[:, None]], axis=1))
+    adv, targets = gae(reward, v, next_v, batch.terminated, done, config.discounting, config.gae_lambda, unroll=True)
+    return (_normalised(adv) if config.normalize_advantage else adv), targets
+
+
+def _loss(params, state, config, action_size, batch, learn, old_value, old_mean, old_std):
+    """PPO loss on a minibatch. ``learn``: ``(advantages, value targets)``, or with
+    ``advantages="minibatch"`` ``(scaled reward, rollout critic's next-state values)``."""
+    value = _value(params["value"], state, config, batch.obs)
+    if config.advantages == "minibatch":
+        adv, targets = _fresh_advantages(params["value"], state, config, batch, value, *learn)
+    else:
+        adv, targets = learn
     mean, std = _replay_policy(params["policy"], state, config, action_size, batch)
     log_prob = nets.gaussian_log_prob(batch.raw_action, mean, std)
     ratio = jnp.exp(log_prob - batch.log_prob)
@@ -294,7 +333,6 @@ def _loss(params, state, config, action_size, batch, adv, targets, old_value, ol
         policy_loss = -jnp.mean(jnp.minimum(ratio * adv, clipped * adv))
     else:
         policy_loss = -jnp.mean(ratio * adv) + state.kl_coef * kl
-    value = _value(params["value"], state, config, batch.obs)
     v_err = (value - targets) ** 2
     if config.value_clipping > 0:
         v_clip = old_value + jnp.clip(value - old_value, -config.value_clipping, config.value_clipping)
@@ -330,12 +368,14 @@ def _update(state, batch, config, action_size, shard_minibatches):
     reward = batch.reward * config.reward_scaling
     value = _value(state.params["value"], state, config, batch.obs)
     next_value = _value(state.params["value"], state, config, batch.final_obs)
-    done = batch.terminated | batch.truncated
-    adv, targets = gae(reward, value, next_value, batch.terminated, done, config.discounting, config.gae_lambda)
-    if config.normalize_advantage:
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    if config.advantages == "minibatch":
+        learn = (reward, next_value)
+    else:
+        done = batch.terminated | batch.truncated
+        adv, targets = gae(reward, value, next_value, batch.terminated, done, config.discounting, config.gae_lambda)
+        learn = (_normalised(adv) if config.normalize_advantage else adv, targets)
     old_mean, old_std = _replay_policy(state.params["policy"], state, config, action_size, batch)
-    data = (batch, adv, targets, value, old_mean, old_std)
+    data = (batch, learn, value, old_mean, old_std)
     optimizer = _optimizer(config)
     # the loop optimises `params` as given or as one flat vector (see PPOConfig.flat_optimizer)
     params, unravel = ravel_pytree(state.params) if config.flat_optimizer else (state.params, lambda p: p)
