@@ -17,6 +17,8 @@ Usage::
 
     python -m benchmarks.train_throughput --out benchmarks/results/cpu_train_throughput.json
     python -m benchmarks.train_throughput --raw-envs 256,1024,4096,16384 --ppo-envs 2048 --out gpu.json
+    # another env (no anchor exists): its training rate against its own raw-step rate
+    python -m benchmarks.train_throughput --env-id FetchPush --no-anchor --ppo-envs 2048 --raw-envs 2048 --out fp.json
 """
 
 from __future__ import annotations
