@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
-# Issue 8 on the GPU machine, in stages (STAGES, default train,learning,first; two device calls
-# fit them: STAGES=train, then STAGES=learning,first,profile):
+# Issue 8 on the GPU machine, in stages (STAGES, default train,scaling,learning,first; one device
+# call of 590 s fits train, or scaling+learning, or first+profile):
 #   train:    PPO at 2048 envs (TF32 learner matmuls, 4 line-search iterations: on MJX the same
 #             trajectories as Playground's 8, see envs/cheetah.py; a reset pool of 4 starts per
 #             env, see wrappers.VecEnv) vs the anchor at its own default precision, raw stepping
-#             on both sides at RAW_ENVS, then ours alone at SCALING_ENVS (where the card saturates);
+#             on both sides at RAW_ENVS;
+#   scaling:  raw stepping, ours alone, at SCALING_ENVS (where the card saturates);
 #   learning: mjxrl PPO with Playground's config for 20M env steps over 3 seeds;
 #   first:    time to the first update, cold / with a warm persistent cache (VARIANTS);
 #   profile:  a jax.profiler trace of one PPO update (benchmarks/gpu_profile.py).
@@ -16,7 +17,7 @@
 set -euo pipefail
 source benchmarks/device_env.sh
 out=${OUT:-/tmp}
-stages=${STAGES:-train,learning,first}
+stages=${STAGES:-train,scaling,learning,first}
 ours=(--set matmul_precision=high)
 for kv in ${PPO_SET-}; do ours+=(--set "$kv"); done
 for kv in ${ENV_SET-ls_iterations=4}; do ours+=(--env-set "$kv"); done
@@ -25,8 +26,10 @@ quiet() { grep --line-buffered -v Warning; }
 if [[ $stages == *train* ]]; then
   python3 -m benchmarks.train_throughput --out "$out/gpu_train_throughput.json" --ppo-envs 2048 \
     --raw-envs "${RAW_ENVS:-2048,8192}" --raw-steps 200 --ppo-chunks 3 --anchor-evals 3 "${ours[@]}" 2>&1 | quiet
+fi
+if [[ $stages == *scaling* ]]; then
   python3 -m benchmarks.train_throughput --out "$out/gpu_raw_scaling.json" --no-anchor --ppo-envs "" \
-    --raw-envs "${SCALING_ENVS:-16384,32768,65536}" --raw-steps 200 "${ours[@]}" 2>&1 | quiet
+    --raw-envs "${SCALING_ENVS:-32768,65536,16384}" --raw-steps 200 "${ours[@]}" 2>&1 | quiet
 fi
 if [[ $stages == *learning* ]]; then
   JAX_COMPILATION_CACHE_DIR=/tmp/mjxrl-jax-cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 \
