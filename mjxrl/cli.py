@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import sys
 import time
@@ -62,8 +63,6 @@ DEFAULT_COMPILE_CACHE = "~/.cache/mjxrl/jax"
 
 def enable_compile_cache(arg: str | None) -> str | None:
     """Point JAX's persistent compilation cache at ``arg`` (see ``--compile-cache``); the folder used, or None."""
-    import os
-
     import jax
 
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):  # the user's JAX setting already applies
@@ -188,8 +187,6 @@ def init_distributed() -> bool:
     JAX, e.g. under SLURM or Open MPI). Must run before anything touches a device, so
     ``main`` calls it first; a second call is a no-op.
     """
-    import os
-
     import jax
 
     if jax.distributed.is_initialized():

@@ -247,30 +247,27 @@ class VecEnv:
         stats = self._update_stats(state.stats, stepped, done, bad)
         final_obs = stepped.obs
 
-        def restart_keys(s):
-            return jax.vmap(lambda k: jax.random.split(k)[1])(s.key)
-
         if self.reset_pool:
             # a restart is a gather from the pool: cheap enough to select every step, which
             # keeps the step free of a data-dependent branch (on a GPU a cond's predicate is
             # read back by the host, draining the launch queue once per env step)
-            after = _where(done, self._from_pool(state.starts, restart_keys(stepped)), stepped)
+            after = _where(done, self._from_pool(state.starts, stepped.key), stepped)
         else:
             any_done = jnp.any(done).astype(jnp.int32)
             for name in axis_names:
                 any_done = jax.lax.pmax(any_done, name)
-            after = jax.lax.cond(
-                any_done > 0,
-                lambda s: _where(done, jax.vmap(self.env.reset)(restart_keys(s)), s),
-                lambda s: s,
-                stepped,
-            )
+
+            def do_reset(s):
+                keys = jax.vmap(lambda k: jax.random.split(k)[1])(s.key)
+                return _where(done, jax.vmap(self.env.reset)(keys), s)
+
+            after = jax.lax.cond(any_done > 0, do_reset, lambda s: s, stepped)
         # the transition's reward/flags belong to the step just taken, not to the reset
         after = after.replace(reward=stepped.reward, terminated=stepped.terminated, truncated=stepped.truncated)
         return after.replace(final_obs=final_obs, stats=stats, starts=state.starts)
 
     def _from_pool(self, starts: core.EnvState, keys: jax.Array) -> core.EnvState:
-        """One of each env's pooled start states, picked by (and then keyed with) ``keys``."""
+        """One of each env's pooled start states, picked with (and then keyed by) a split of its ``keys``."""
         pick, fresh = jax.vmap(jax.random.split, out_axes=1)(keys)
         idx = jax.vmap(lambda k: jax.random.randint(k, (), 0, self.reset_pool))(pick)
         chosen = jax.tree.map(lambda x: x[jnp.arange(self.num_envs), idx], starts.replace(starts=None))
