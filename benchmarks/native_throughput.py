@@ -8,7 +8,8 @@ the same CPU, in one process, from the same reset states, with random actions:
 * ``bare``: the reference, a Python loop over ``Batch.step()`` on the same model with
   the same thread count, writing controls each step and computing nothing else; a
   second reference column steps a persistent batch with ``stage=mjSTAGE_VEL``
-  (derived fields at the new state, which the env needs for its reward);
+  (derived fields at the new state, which the env needs for its reward), and a third a
+  persistent batch with no stage (what keeping one ``MjData`` per simulation costs alone);
 * ``jax``: mjxrl's ``CheetahRun`` on ``impl="jax"`` (MJX-JAX), stepped like native.
 
 Usage::
@@ -75,6 +76,7 @@ def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: b
     runners = {
         "native": (ours, steps),
         "bare": (bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_NONE), False, env_id=env_id), steps),
+        "bare_persistent": (bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_NONE), True, env_id=env_id), steps),
         "bare_vel": (bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_VEL), True, env_id=env_id), steps),
     }
     jax_compile = None
@@ -93,7 +95,11 @@ def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: b
         "reference_steps_per_s": median("bare"),
         "ratio": ratio("bare"),
         "reference": "mujoco.batch.Batch(nthread=threads).step() loop, same model and start states",
+        "reference_persistent_steps_per_s": median("bare_persistent"),
+        "reference_persistent": "persistent Batch.step(): one MjData per simulation kept between calls, no stage",
+        "persistent_vs_reference": float(np.median(np.asarray(rates["bare_persistent"]) / np.asarray(rates["bare"]))),
         "reference_vel_steps_per_s": median("bare_vel"),
+        "reference_vel_vs_reference": float(np.median(np.asarray(rates["bare_vel"]) / np.asarray(rates["bare"]))),
         "ratio_vs_reference_vel": ratio("bare_vel"),
         "reference_vel": "persistent Batch.step(stage=mjSTAGE_VEL): derived fields at the new state, as native",
         "native_compile_s": compile_s,
@@ -108,7 +114,7 @@ def _print_row(r: dict[str, Any]) -> None:
     jax_cols = (f"{r['jax_steps_per_s']:>10,.0f} {r['ratio_vs_jax']:>7.1f}x" if "jax_steps_per_s" in r
                 else f"{'-':>10} {'-':>8}")
     print(f"{r['env_id']:>18} {r['num_envs']:>6} {r['threads']:>4} {r['ours_steps_per_s']:>11,.0f} {r['reference_steps_per_s']:>11,.0f} "
-          f"{r['ratio']:>6.2f}x {r['reference_vel_steps_per_s']:>11,.0f} {r['ratio_vs_reference_vel']:>6.2f}x {jax_cols}",
+          f"{r['ratio']:>6.2f}x {r['persistent_vs_reference']:>8.2f}x {r['reference_vel_vs_reference']:>8.2f}x {r['reference_vel_steps_per_s']:>11,.0f} {r['ratio_vs_reference_vel']:>6.2f}x {jax_cols}",
           flush=True)
 
 
@@ -126,7 +132,7 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.native_throughput"] + sys.argv[1:])}
     print(f"device: {base['device']}")
-    print(f"{'env':>18} {'envs':>6} {'thr':>4} {'native':>11} {'bare':>11} {'ratio':>7} {'bare+vel':>11} {'ratio':>7} {'mjx-jax':>10} {'native/jax':>8}")
+    print(f"{'env':>18} {'envs':>6} {'thr':>4} {'native':>11} {'bare':>11} {'ratio':>7} {'pers/bare':>9} {'vel/bare':>9} {'bare+vel':>11} {'ratio':>7} {'mjx-jax':>10} {'native/jax':>8}")
     rows = []
     for env_id in [e for e in args.env_ids.split(",") if e]:
         for n in [int(x) for x in args.envs.split(",") if x]:

@@ -17,6 +17,8 @@
 # eulerdamp=False for Playground's exact cheetah model) as --env-set.
 #   bash benchmarks/prepare_gpu_carry.sh, then run with carry [".whl", ".whl_extra"] and
 #   command: STAGES=train bash benchmarks/run_gpu_issue8.sh
+# TAG (default empty) is appended to the train stage's JSON name; NO_ANCHOR=1 skips the anchor there
+# (a second variant on the same warm card, compared against the first call's anchor).
 set -euo pipefail
 source benchmarks/device_env.sh
 out=${OUT:-/tmp}
@@ -27,8 +29,9 @@ for kv in ${ENV_SET-ls_iterations=4}; do ours+=(--env-set "$kv"); done
 for kv in ${TRAIN_SET-reset_pool=4}; do ours+=(--train-set "$kv"); done
 quiet() { grep --line-buffered -v Warning; }
 if [[ $stages == *train* ]]; then
-  python3 -m benchmarks.train_throughput --out "$out/gpu_train_throughput.json" --ppo-envs 2048 \
-    --raw-envs "${RAW_ENVS:-2048,8192}" --raw-steps 200 --ppo-chunks 3 --anchor-evals 3 "${ours[@]}" 2>&1 | quiet
+  anchor_args=(--anchor-evals 3); [[ ${NO_ANCHOR:-0} == 1 ]] && anchor_args=(--no-anchor)
+  python3 -m benchmarks.train_throughput --out "$out/gpu_train_throughput${TAG-}.json" --ppo-envs 2048 \
+    --raw-envs "${RAW_ENVS-2048,8192}" --raw-steps 200 --ppo-chunks 3 "${anchor_args[@]}" "${ours[@]}" 2>&1 | quiet
 fi
 if [[ $stages == *scaling* ]]; then
   python3 -m benchmarks.train_throughput --out "$out/gpu_raw_scaling.json" --no-anchor --ppo-envs "" \

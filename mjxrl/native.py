@@ -35,6 +35,11 @@ from mujoco import batch as mj_batch
 STATE_FIELDS = ("time", "qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied")
 # The ones NativeData always mirrors in float32 (the others only on request).
 MIRRORED = ("time", "qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat")
+_MIRROR_COMPONENT = {
+    "time": mujoco.mjtState.mjSTATE_TIME, "qpos": mujoco.mjtState.mjSTATE_QPOS, "qvel": mujoco.mjtState.mjSTATE_QVEL,
+    "act": mujoco.mjtState.mjSTATE_ACT, "ctrl": mujoco.mjtState.mjSTATE_CTRL,
+    "mocap_pos": mujoco.mjtState.mjSTATE_MOCAP_POS, "mocap_quat": mujoco.mjtState.mjSTATE_MOCAP_QUAT,
+}
 # Derived fields carried when an env does not name its own. Every carried field is
 # copied out of MuJoCo and through JAX each step, so envs name just what they read
 # (physics.load(fields=...)): on the cheetah at 1024 envs the default set costs ~15%.
@@ -127,6 +132,15 @@ class Simulator:
             self.layout[f] = (offset, size)
             offset += size
         self.packed_size = offset
+        # The mirrored fields are columns of the full state rows: one gather copies them all
+        # into the packed output (per-field binds and copies cost ~60 us a step at 256 envs).
+        cols = []
+        for f in MIRRORED:
+            o, size = probe._component(_MIRROR_COMPONENT[f])
+            if size != self.layout[f][1]:
+                raise AssertionError(f"state component of {f} has {size} values, MjData has {self.layout[f][1]}")
+            cols.extend(range(o, o + size))
+        self._mirror_cols = np.asarray(cols, np.intp)
         mujoco.mj_resetData(mj_model, mj_data)
         row = np.empty(self.full_nstate)
         mujoco.mj_getState(mj_model, mj_data, row, mujoco.mjtState.mjSTATE_INTEGRATION)
@@ -219,7 +233,9 @@ class Simulator:
             diverged = b.warning[:, _DIVERGED, 1].any(axis=1)
             out_rows = np.concatenate([full[:, :a], full[:, z:]], axis=1)
             packed = np.empty((n, self.packed_size), np.float32)
-            for f, (o, size) in self.layout.items():
+            packed[:, : len(self._mirror_cols)] = full[:, self._mirror_cols]
+            for f in self.derived:
+                o, size = self.layout[f]
                 packed[:, o : o + size] = b.bind(f).reshape(n, size)
         if diverged.any():
             out_rows[diverged] = np.nan
