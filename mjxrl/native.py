@@ -133,7 +133,7 @@ class Simulator:
             offset += size
         self.packed_size = offset
         # The mirrored fields are columns of the full state rows: one gather copies them all
-        # into the packed output (per-field binds and copies cost ~60 us a step at 256 envs).
+        # into the packed output (per-field binds and copies took 35-50 us a step at 256 envs, the gather 15-22).
         cols = []
         for f in MIRRORED:
             o, size = probe._component(_MIRROR_COMPONENT[f])
