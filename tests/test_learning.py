@@ -33,7 +33,10 @@ def _learn(ppo_over, steps):
 @pytest.mark.parametrize(
     "ppo_over,steps",
     # default (minibatch) advantages, seed 0: past 150 after ~400K steps, ~320 at 700K
-    [({}, 700_000), ({"recurrent": True, "lstm_size": 32}, 1_200_000), ({"advantages": "batch"}, 1_200_000),
+    [({}, 700_000), ({"recurrent": True, "lstm_size": 32}, 1_200_000),
+     # slow: the pre-session-8 GAE timing, no longer the default; CI covers its update through
+     # tests/test_gae.py (equal to the minibatch timing on the first step, different after)
+     pytest.param({"advantages": "batch"}, 1_200_000, marks=pytest.mark.slow),
      # slow: bfloat16 matmuls are emulated on a CPU; CI covers the dtype through
      # tests/test_gae.py (one update tracks the float32 one within 5 % of the step)
      pytest.param({"compute_dtype": "bfloat16"}, 700_000, marks=pytest.mark.slow)],

@@ -125,7 +125,7 @@ def test_gradient_through_native_physics_names_the_jax_backend():
     with pytest.raises(native.GradientError, match="impl='jax'"):
         jax.grad(loss)(jnp.zeros(2))
     jax_env = mjxrl.make("PointMassEasy", impl="jax", **SMALL_ENV)
-    jax_state = jax_env.reset(jax.random.key(0))
+    jax_state = jax.jit(jax_env.reset)(jax.random.key(0))  # eager MJX ops: tens of seconds
     grad = jax.jit(jax.grad(lambda a: jax_env.step(jax_state, a).data.qvel.sum()))(jnp.ones(2))  # eager grad: 60 s
     assert np.all(np.isfinite(grad)) and np.any(grad != 0)
 
