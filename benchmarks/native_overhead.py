@@ -1,0 +1,139 @@
+"""Where a native env step's time goes beyond ``Batch.step`` (issue 3's bound, NOTES.md native entry 7).
+
+For each env count, three timings of ``jit(scan(vmap(env.step)))`` on CheetahRun (random actions):
+
+* ``step_ms``: the whole native step, with ``host_ms`` (time inside ``Simulator.host_op``) and
+  ``batch_step_ms`` (time inside ``mujoco.batch.Batch.step``) measured in the same calls;
+  ``host_python_ms`` = host_ms - batch_step_ms;
+* ``jax_side_ms``: the same program with the host op replaced by its cached first result (the
+  callback, the env's XLA code and the runner's random actions; no physics, no host work);
+* ``empty_callback_ms``: a scan of bare ``jax.pure_callback`` calls with the native shapes.
+
+Usage::
+
+    python -m benchmarks.native_overhead --out benchmarks/results/cpu_native_overhead.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import batch as mj_batch
+
+import mjxrl
+from benchmarks.train_throughput import _write, device_name, raw_step_runner, versions
+from mjxrl import native
+
+
+def _median_ms(run, steps: int, rounds: int) -> float:
+    return float(np.median([run() for _ in range(rounds)]) / steps * 1e3)
+
+
+def step_split(num_envs: int, steps: int, rounds: int, threads: int) -> dict[str, float]:
+    """Whole native step vs the time inside ``host_op`` and ``Batch.step`` (same calls)."""
+    acc = {"host": 0.0, "batch": 0.0, "calls": 0}
+    host_op, batch_step = native.Simulator.host_op, mj_batch.Batch.step
+
+    def timed_host(self, *a, **k):
+        t = time.perf_counter()
+        out = host_op(self, *a, **k)
+        acc["host"] += time.perf_counter() - t
+        acc["calls"] += 1
+        return out
+
+    def timed_step(self, *a, **k):
+        t = time.perf_counter()
+        out = batch_step(self, *a, **k)
+        acc["batch"] += time.perf_counter() - t
+        return out
+
+    native.Simulator.host_op, mj_batch.Batch.step = timed_host, timed_step
+    try:
+        run, _ = raw_step_runner(num_envs, steps, "native", threads)
+        rows = []
+        for _ in range(rounds):
+            acc.update(host=0.0, batch=0.0, calls=0)
+            wall = run()
+            rows.append((wall / steps, acc["host"] / acc["calls"], acc["batch"] / acc["calls"]))
+    finally:
+        native.Simulator.host_op, mj_batch.Batch.step = host_op, batch_step
+    step, host, batch = (float(np.median(c)) * 1e3 for c in zip(*rows))
+    return {"step_ms": step, "host_ms": host, "batch_step_ms": batch, "host_python_ms": host - batch}
+
+
+def jax_side(num_envs: int, steps: int, rounds: int, threads: int) -> float:
+    """The native step with the host op answering from a cache: everything but the host work."""
+    host_op, cache = native.Simulator.host_op, {}
+
+    def cached(self, op, state, wvals, pvals):
+        key = (op, state.shape)
+        if key not in cache:
+            cache[key] = host_op(self, op, state, wvals, pvals)
+        return cache[key]
+
+    native.Simulator.host_op = cached
+    try:
+        run, _ = raw_step_runner(num_envs, steps, "native", threads)
+        return _median_ms(run, steps, rounds)
+    finally:
+        native.Simulator.host_op = host_op
+
+
+def empty_callback(num_envs: int, steps: int, rounds: int, sim: native.Simulator) -> float:
+    """A scan of ``pure_callback`` calls with the native step's input and output shapes."""
+    shapes = (jax.ShapeDtypeStruct((num_envs, 2 * sim.nstate), jnp.uint32),
+              jax.ShapeDtypeStruct((num_envs, sim.packed_size), jnp.float32))
+    outs = tuple(np.zeros(s.shape, s.dtype) for s in shapes)
+
+    def body(carry, _):
+        rows, acc = carry
+        new_rows, packed = jax.pure_callback(lambda r, a: outs, shapes, rows, acc)
+        return (new_rows, acc + packed[:, :1]), None
+
+    f = jax.jit(lambda r, a: jax.lax.scan(body, (r, a), None, length=steps)[0])
+    args = (jnp.zeros(shapes[0].shape, jnp.uint32), jnp.zeros((num_envs, 1)))
+    jax.block_until_ready(f(*args))
+
+    def run() -> float:
+        t = time.perf_counter()
+        jax.block_until_ready(f(*args))
+        return time.perf_counter() - t
+
+    return _median_ms(run, steps, rounds)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """CLI entry point: measure, print a table, write JSON."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="JSON file to write")
+    p.add_argument("--envs", default="256,1024,4096")
+    p.add_argument("--steps", type=int, default=100, help="timed steps per round")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--threads", type=int, default=0, help="0: every available core")
+    args = p.parse_args(argv)
+    threads = args.threads or native.default_threads()
+    sim = mjxrl.make("CheetahRun", impl="native", threads=threads).physics.sim
+    base: dict[str, Any] = {"device": device_name(), "versions": versions(), "env_id": "CheetahRun", "threads": threads,
+                            "command": " ".join(["python -m benchmarks.native_overhead"] + sys.argv[1:])}
+    print(f"device: {base['device']}")
+    print(f"{'envs':>6} {'step ms':>8} {'Batch.step':>10} {'host py':>8} {'jax side':>8} {'empty cb':>8}")
+    rows = []
+    for n in [int(x) for x in args.envs.split(",") if x]:
+        row = dict(base, num_envs=n, **step_split(n, args.steps, args.rounds, threads),
+                   jax_side_ms=jax_side(n, args.steps, args.rounds, threads),
+                   empty_callback_ms=empty_callback(n, args.steps, args.rounds, sim))
+        rows.append(row)
+        print(f"{n:>6} {row['step_ms']:>8.3f} {row['batch_step_ms']:>10.3f} {row['host_python_ms']:>8.3f} "
+              f"{row['jax_side_ms']:>8.3f} {row['empty_callback_ms']:>8.3f}", flush=True)
+        _write(args.out, rows)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
