@@ -35,11 +35,6 @@ from mujoco import batch as mj_batch
 STATE_FIELDS = ("time", "qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied")
 # The ones NativeData always mirrors in float32 (the others only on request).
 MIRRORED = ("time", "qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat")
-_MIRROR_COMPONENT = {
-    "time": mujoco.mjtState.mjSTATE_TIME, "qpos": mujoco.mjtState.mjSTATE_QPOS, "qvel": mujoco.mjtState.mjSTATE_QVEL,
-    "act": mujoco.mjtState.mjSTATE_ACT, "ctrl": mujoco.mjtState.mjSTATE_CTRL,
-    "mocap_pos": mujoco.mjtState.mjSTATE_MOCAP_POS, "mocap_quat": mujoco.mjtState.mjSTATE_MOCAP_QUAT,
-}
 # Derived fields carried when an env does not name its own. Every carried field is
 # copied out of MuJoCo and through JAX each step, so envs name just what they read
 # (physics.load(fields=...)): on the cheetah at 1024 envs the default set costs ~15%.
@@ -132,11 +127,12 @@ class Simulator:
             self.layout[f] = (offset, size)
             offset += size
         self.packed_size = offset
-        # The mirrored fields are columns of the full state rows: one gather copies them all
-        # into the packed output (per-field binds and copies took 35-50 us a step at 256 envs, the gather 15-22).
+        # The mirrored fields are columns of the full state rows (mjSTATE_<FIELD>): one gather
+        # copies them all into the packed output (per-field binds and copies took 35-50 us a
+        # step at 256 envs, the gather 15-22).
         cols = []
         for f in MIRRORED:
-            o, size = probe._component(_MIRROR_COMPONENT[f])
+            o, size = probe._component(getattr(mujoco.mjtState, f"mjSTATE_{f.upper()}"))
             if size != self.layout[f][1]:
                 raise AssertionError(f"state component of {f} has {size} values, MjData has {self.layout[f][1]}")
             cols.extend(range(o, o + size))
