@@ -2,17 +2,12 @@
 
 import os as _os
 
-import jax as _jax
-
 # Running from a source checkout (``python -m ...`` in the repo root puts the folder
 # ``mjxrl/`` ahead of the installed package): the top-level ``envs/`` folder is what an
 # install maps to ``mjxrl.envs``, so let the package find it there too.
 _root = _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__)))
 if not _os.path.isdir(_os.path.join(__path__[0], "envs")) and _os.path.isfile(_os.path.join(_root, "envs", "__init__.py")):
     __path__.append(_root)
-
-# Explicit matmul precision: float32 everywhere (TPU/GPU defaults would use bf16/TF32 passes).
-_jax.config.update("jax_default_matmul_precision", "highest")
 
 from mjxrl.core import Env, EnvState, env_config, make, registered_envs  # noqa: E402
 

@@ -10,6 +10,7 @@ import sys
 import time
 
 from mjxrl import config as config_lib
+from mjxrl import registry
 
 
 def _train_parser(sub) -> None:
@@ -19,7 +20,7 @@ def _train_parser(sub) -> None:
         description="Train on ENV_ID and write config.json, metrics.csv, tb/, checkpoints/ and curve.png into --out.",
     )
     p.add_argument("env_id", nargs="?", help="registered env id (see `mjxrl list`); omit with --resume")
-    p.add_argument("--algo", default=None, help="learner (default: ppo)")
+    p.add_argument("--algo", default=None, help=f"learner, one of: {', '.join(registry.algos())} (default: ppo)")
     p.add_argument("--num-envs", type=int, default=None, help="parallel envs per seed")
     p.add_argument("--total-steps", type=int, default=None, help="env steps per seed")
     p.add_argument("--seed", type=int, default=None, help="first seed")
@@ -45,7 +46,8 @@ def _train_parser(sub) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override any config field: train.<field>, ppo.<field> or env.<field> (e.g. ppo.learning_rate=1e-3)",
+        help="override any config field: train.<field>, <algo>.<field> (e.g. ppo.learning_rate=1e-3, "
+        "exploration.agent.learning_rate=3e-4) or env.<field>",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument(
@@ -94,7 +96,8 @@ def _cmd_train(args) -> int:
         "devices": args.devices,
     }
     flags = {k: v for k, v in flags.items() if v is not None}
-    sets = loops.parse_set(args.set)
+    if args.algo is not None:
+        registry.get(args.algo)  # an unknown --algo lists the valid ones
     if args.resume:
         out = pathlib.Path(args.resume)
         cfg_path = out / "config.json"
@@ -103,36 +106,53 @@ def _cmd_train(args) -> int:
         saved = json.loads(cfg_path.read_text())
         if args.env_id and args.env_id != saved["train"]["env_id"]:
             raise SystemExit(f"mjxrl: {out} is a {saved['train']['env_id']} run, not {args.env_id}")
+        algo = saved["train"].get("algo", "ppo")
+        if args.algo is not None and args.algo != algo:
+            raise SystemExit(f"mjxrl: {out} is an --algo {algo} run, not {args.algo}")
+        sets = loops.parse_set(args.set, algo)
         train = {**saved["train"], **flags, **sets["train"]}
-        ppo_over = {**saved["ppo"], **sets["ppo"]}
+        learner = {**saved.get(algo, {}), **sets["learner"]}
         env = {**saved["env"], **sets["env"]}
     else:
         if not args.env_id:
             raise SystemExit("mjxrl train: give an ENV_ID (see `mjxrl list`) or --resume DIR")
+        sets = loops.parse_set(args.set, args.algo or "ppo")
         train = {"env_id": args.env_id, **flags, **sets["train"]}
-        ppo_over, env = sets["ppo"], sets["env"]
+        learner, env = sets["learner"], sets["env"]
         out = pathlib.Path(args.out or f"runs/{args.env_id}-{time.strftime('%Y%m%d-%H%M%S')}")
-    config = loops.make_config(train, ppo_over, env)
+    config = loops.make_config(train, learner, env)
     result = loops.train(config, out_dir=out, resume=bool(args.resume), verbose=not args.quiet)
     last = [r for r in result.metrics if r["iteration"] == result.metrics[-1]["iteration"]] if result.metrics else []
     for r in last:
-        print(f"seed {int(r['seed'])}: env steps {int(r['env_steps']):,}, episode return {r['episode_return']:.2f}")
+        scores = [f"episode return {r['episode_return']:.2f}"] if "episode_return" in r else []
+        scores += [f"{k} {r[k]:.3f}" for k in r if k.startswith("eval_") and not k.endswith("_std")]
+        print(f"seed {int(r['seed'])}: env steps {int(r['env_steps']):,}, " + ", ".join(scores))
     print(f"run written to {out}")
     return 0
 
 
 def _cmd_eval(args) -> int:
+    import dataclasses
+
     import jax
     import numpy as np
 
     from mjxrl import loops
 
     setup, state = loops.load_run(args.run_dir)
-    seeds = setup.config.train.num_seeds
-    for s in range(seeds):
-        learner = state.learner if seeds == 1 else jax.tree.map(lambda x: x[s], state.learner)
-        ret = np.asarray(jax.jit(lambda l, k: loops.evaluate(setup, l, k, args.episodes))(learner, jax.random.PRNGKey(args.seed)))
-        print(f"seed {setup.config.train.seed + s}: return mean {ret.mean():.2f} std {ret.std():.2f} over {args.episodes} episodes")
+    tc = setup.config.train
+    if args.episodes != tc.eval_envs:
+        setup = loops.build(dataclasses.replace(setup.config, train=dataclasses.replace(tc, eval_envs=args.episodes)))
+    scores = jax.device_get(jax.jit(lambda l, k: loops.evaluate(setup, l, k))(state.learner, jax.random.PRNGKey(args.seed))
+                            if tc.num_seeds == 1 else
+                            jax.jit(jax.vmap(lambda l, k: loops.evaluate(setup, l, k), in_axes=(0, None)))(
+                                state.learner, jax.random.PRNGKey(args.seed)))
+    for s in range(tc.num_seeds):
+        parts = []
+        for name, values in scores.items():
+            v = np.asarray(values if tc.num_seeds == 1 else values[s])
+            parts.append(f"{name} mean {v.mean():.2f} std {v.std():.2f} over {v.size} episodes")
+        print(f"seed {tc.seed + s}: " + "; ".join(parts))
     return 0
 
 

@@ -64,6 +64,9 @@ def _coerce(value: Any, annotation: Any, name: str) -> Any:
 def replace(config: T, overrides: dict[str, Any] | None = None, *, what: str = "config") -> T:
     """``dataclasses.replace`` that rejects unknown keys (listing valid ones) and coerces types.
 
+    Nested config fields take a dict (``{"agent": {"learning_rate": 3e-4}}``) or dotted
+    keys (``"agent.learning_rate"``).
+
     Raises:
       ValueError: for an unknown key or a value that does not fit the field's type.
     """
@@ -71,10 +74,25 @@ def replace(config: T, overrides: dict[str, Any] | None = None, *, what: str = "
         return config
     hints = typing.get_type_hints(type(config))
     valid = field_names(config)
-    unknown = sorted(set(overrides) - set(valid))
+    flat: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {}
+    for key, value in overrides.items():
+        head, dot, rest = key.partition(".")
+        if dot:
+            nested.setdefault(head, {})[rest] = value
+        elif isinstance(value, dict) and dataclasses.is_dataclass(getattr(config, key, None)):
+            nested.setdefault(key, {}).update(value)
+        else:
+            flat[key] = value
+    unknown = sorted((set(flat) | set(nested)) - set(valid))
     if unknown:
         raise ValueError(f"unknown {what} key(s) {', '.join(unknown)}; valid: {', '.join(valid)}")
-    coerced = {k: _coerce(v, hints[k], f"{what}.{k}") for k, v in overrides.items()}
+    coerced = {k: _coerce(v, hints[k], f"{what}.{k}") for k, v in flat.items()}
+    for head, sub in nested.items():
+        inner = getattr(config, head)
+        if not dataclasses.is_dataclass(inner):
+            raise ValueError(f"{what}.{head} is not a nested config; set it as {what}.{head}=VALUE")
+        coerced[head] = replace(inner, sub, what=f"{what}.{head}")
     new = dataclasses.replace(config, **coerced)
     validate = getattr(new, "validate", None)
     if validate is not None:

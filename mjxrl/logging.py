@@ -67,7 +67,9 @@ class RunLogger:
         self._rewrite()
         if self._tb is not None:
             for r in rows:
-                self._tb.add_scalar(f"seed{r['seed']}/eval_return", r["eval_return"], int(r["env_steps"]))
+                for k, v in r.items():
+                    if k.startswith("eval_") and isinstance(v, float) and not math.isnan(v):
+                        self._tb.add_scalar(f"seed{r['seed']}/{k}", v, int(r["env_steps"]))
 
     def close(self) -> None:
         """Flush and close the TensorBoard writer."""
@@ -85,13 +87,15 @@ def plot_curve(csv_path: pathlib.Path, png_path: pathlib.Path, title: str = "") 
     with pathlib.Path(csv_path).open() as f:
         rows = list(csv.DictReader(f))
     fig, ax = plt.subplots(figsize=(6, 4))
+    eval_key = next((k for k in (rows[0] if rows else {}) if k.startswith("eval_") and not k.endswith("_std")), None)
     for seed in sorted({r["seed"] for r in rows}):
-        pts = [(float(r["env_steps"]), float(r["episode_return"])) for r in rows if r["seed"] == seed and r["episode_return"] not in ("", "nan")]
+        mine = [r for r in rows if r["seed"] == seed]
+        pts = [(float(r["env_steps"]), float(r["episode_return"])) for r in mine if r.get("episode_return") not in (None, "", "nan")]
         if pts:
             ax.plot(*zip(*pts), label=f"seed {seed}")
-        ev = [(float(r["env_steps"]), float(r["eval_return"])) for r in rows if r["seed"] == seed and r.get("eval_return") not in (None, "", "nan")]
+        ev = [(float(r["env_steps"]), float(r[eval_key])) for r in mine if eval_key and r.get(eval_key) not in (None, "", "nan")]
         if ev:
-            ax.plot(*zip(*ev), "o--", label=f"eval seed {seed}")
+            ax.plot(*zip(*ev), "o--", label=f"{eval_key} seed {seed}")
     ax.set_xlabel("env steps")
     ax.set_ylabel("episode return")
     ax.set_title(title)

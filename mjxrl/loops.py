@@ -1,19 +1,13 @@
-"""The training loop engine: jitted chunks of (rollout -> update), a Python outer loop.
+"""The training loop engine: jitted chunks of (collect -> update), a Python outer loop.
 
-A chunk is ``lax.scan`` over K iterations; each iteration rolls the batched env out for
-``num_unrolls x unroll_length`` steps and runs one learner update. Several seeds run in
-one program by ``vmap`` over a leading seed axis of the whole :class:`TrainState`.
-Between chunks the outer loop logs (progress line, ``metrics.csv``, TensorBoard),
-checkpoints the whole state and evaluates.
-
-Several devices (``train.devices``): the chunk is one ``jax.jit`` program over a
-``Mesh`` of the devices with one axis, :data:`ENV_AXIS`. Every per-env leaf of the state
-(env states, policy carry: the ``num_envs`` axis, axis 1 under a seed axis) is sharded
-over it, the learner state, keys and counters are replicated, and XLA inserts the
-collectives (gradient and statistics all-reduces, the minibatch shuffle's exchange).
-The program's semantics are those of one device, so results agree with a one-device run
-up to float reduction order, and a checkpoint (host arrays) restores on any device count.
-One device is the same path with a one-device mesh.
+The engine runs any :class:`~mjxrl.program.Program` (a learner, an experience source,
+an evaluation) that the registry (:mod:`mjxrl.registry`) builds for ``train.algo``. A
+chunk is ``lax.scan`` over K iterations; each iteration collects one batch from the
+source and runs one learner update. Several seeds run in one program by ``vmap`` over
+a leading seed axis of the whole :class:`TrainState`. Between chunks the outer loop
+logs (progress line, ``metrics.csv``, TensorBoard), checkpoints the whole state and
+evaluates. Several devices: see :mod:`mjxrl.sharding`; one device is the same path with
+a one-device mesh.
 """
 
 from __future__ import annotations
@@ -32,298 +26,101 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from mjxrl import checkpoint, core, wrappers
-from mjxrl import config as config_lib
-from mjxrl.algos import ppo
+from mjxrl import checkpoint, core, program as program_lib, registry, sharding, wrappers
+from mjxrl.run_config import ExperimentConfig, TrainConfig, make_config, parse_set  # noqa: F401 - the engine's API
 
-SEED_AXIS = "seed"
-ENV_AXIS = "envs"  # mesh axis the env batch is sharded over
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """What to train and for how long (learner hyperparameters live in ``ppo``)."""
-
-    env_id: str = "CheetahRun"
-    algo: str = "ppo"
-    num_envs: int = 128
-    total_steps: int = 3_000_000
-    seed: int = 0
-    num_seeds: int = 1
-    action_repeat: int = 1
-    iterations_per_chunk: int = 0
-    reset_pool: int = 0  # > 0: episodes restart from one of this many start states per env (wrappers.VecEnv)
-    checkpoint_every_chunks: int = 1
-    eval_envs: int = 16
-    eval_every_chunks: int = 0
-    eval_at_end: bool = True
-    impl: str = "auto"
-    threads: int = 0
-    devices: int = 0  # devices the env batch is sharded over (all hosts'); 0 = every device (1 for native physics)
-
-    def validate(self) -> None:
-        """Raise ``ValueError`` on values that cannot work."""
-        if self.algo not in ALGOS:
-            raise ValueError(f"unknown algo {self.algo!r}; valid: {', '.join(ALGOS)}")
-        for name in ("num_envs", "total_steps", "num_seeds", "action_repeat", "checkpoint_every_chunks", "eval_envs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("iterations_per_chunk", "eval_every_chunks", "threads", "devices", "reset_pool"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
-
-
-ALGOS = {"ppo": ppo.PPOConfig}
-
-
-@dataclasses.dataclass(frozen=True)
-class ExperimentConfig:
-    """Everything a run needs: train settings, learner config, env overrides."""
-
-    train: TrainConfig = TrainConfig()
-    ppo: ppo.PPOConfig = ppo.PPOConfig()
-    env: dict[str, Any] = dataclasses.field(default_factory=dict)
-
-    def to_json(self) -> dict[str, Any]:
-        """A JSON-able dict (written to ``config.json``)."""
-        return {"train": config_lib.to_dict(self.train), "ppo": config_lib.to_dict(self.ppo), "env": dict(self.env)}
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> "ExperimentConfig":
-        """Inverse of :meth:`to_json`, validating every key."""
-        return make_config(d.get("train", {}), d.get("ppo", {}), d.get("env", {}))
-
-
-def make_config(train: dict | None = None, ppo_over: dict | None = None, env: dict | None = None) -> ExperimentConfig:
-    """Build a validated :class:`ExperimentConfig` from override dicts."""
-    tcfg = config_lib.replace(TrainConfig(), train or {}, what="train")
-    tcfg.validate()
-    pcfg = config_lib.replace(ppo.PPOConfig(), ppo_over or {}, what="ppo")
-    pcfg.validate()
-    env = dict(env or {})
-    if tcfg.impl != "auto" and "impl" not in env:
-        env["impl"] = tcfg.impl
-    if tcfg.threads and "threads" not in env:
-        env["threads"] = tcfg.threads
-    core.env_config(tcfg.env_id, **env)  # validates the env id and overrides
-    return ExperimentConfig(tcfg, pcfg, env)
-
-
-def parse_set(pairs: list[str]) -> dict[str, dict[str, str]]:
-    """Parse ``section.key=value`` strings (sections: train, ppo, env)."""
-    out: dict[str, dict[str, str]] = {"train": {}, "ppo": {}, "env": {}}
-    for pair in pairs:
-        if "=" not in pair:
-            raise ValueError(f"--set expects key=value, got {pair!r}")
-        key, value = pair.split("=", 1)
-        section, _, name = key.partition(".")
-        if not name:
-            section, name = _guess_section(key)
-        if section not in out:
-            raise ValueError(f"unknown config section {section!r} in {key!r}; valid: train, ppo, env")
-        out[section][name] = value
-    return out
-
-
-def _guess_section(key: str) -> tuple[str, str]:
-    hits = [s for s, cls in (("train", TrainConfig), ("ppo", ppo.PPOConfig)) if key in config_lib.field_names(cls)]
-    if len(hits) == 1:
-        return hits[0], key
-    valid = [f"train.{k}" for k in config_lib.field_names(TrainConfig)] + [
-        f"ppo.{k}" for k in config_lib.field_names(ppo.PPOConfig)
-    ]
-    raise ValueError(f"unknown config key {key!r}; valid: {', '.join(valid)}, env.<env field>")
-
-
-# --- state and compiled pieces ----------------------------------------------------
+SEED_AXIS = sharding.SEED_AXIS
 
 
 @struct.dataclass
 class TrainState:
-    """The whole training state: learner, envs, policy carry, RNG and counters."""
+    """The whole training state: learner, experience source (envs, policy carry), RNG and counters."""
 
-    learner: ppo.PPOState
-    env_state: core.EnvState
-    carry: Any
+    learner: Any
+    source: Any
     key: jax.Array
     iteration: jax.Array
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Setup:
-    """Static pieces derived from a config: env, batch geometry, compiled functions."""
+    """Static pieces derived from a config: env, program, batch geometry, mesh."""
 
     config: ExperimentConfig
     env: core.Env
-    vec: wrappers.VecEnv
-    num_unrolls: int
+    program: program_lib.Program
     iterations_per_chunk: int
     steps_per_iteration: int
     total_iterations: int
     mesh: jax.sharding.Mesh
 
 
-def make_mesh(devices: int, num_envs: int) -> jax.sharding.Mesh:
-    """A one-axis (:data:`ENV_AXIS`) mesh of the first ``devices`` devices (0: all of them).
-
-    Raises:
-      ValueError: more devices asked for than exist, or ``num_envs`` does not split
-        evenly over them (each message names the fix).
-    """
-    available = jax.devices()  # every host's devices once jax.distributed is initialised
-    n = devices or len(available)
-    if n > len(available):
-        raise ValueError(
-            f"train.devices = {devices} but only {len(available)} {available[0].platform} device(s) exist; "
-            f"use --devices {len(available)} (or 0 for all of them)"
-        )
-    if num_envs % n:
-        raise ValueError(
-            f"train.num_envs = {num_envs} must be divisible by the {n} devices it is sharded over; "
-            f"use --num-envs {max(n, num_envs // n * n)} or a --devices that divides {num_envs}"
-        )
-    return jax.sharding.Mesh(np.asarray(available[:n]), (ENV_AXIS,))
-
-
 def build(config: ExperimentConfig) -> Setup:
-    """Make the env and work out the batch geometry (errors name the fix)."""
-    tc, pc = config.train, config.ppo
+    """Make the env and the program and work out the schedule (errors name the fix)."""
+    tc = config.train
     env = core.make(tc.env_id, **config.env)
     if tc.action_repeat > 1:
         env = wrappers.ActionRepeat(env, tc.action_repeat)
-    if pc.num_sequences % tc.num_envs:
-        raise ValueError(
-            f"ppo.batch_size * ppo.num_minibatches = {pc.num_sequences} must be a multiple of train.num_envs "
-            f"= {tc.num_envs}; change one of them"
-        )
-    num_unrolls = pc.num_sequences // tc.num_envs
-    per_iter = num_unrolls * pc.unroll_length * tc.num_envs
-    k = tc.iterations_per_chunk or max(1, math.ceil(env.episode_length / (num_unrolls * pc.unroll_length)))
-    total_iters = max(1, math.ceil(tc.total_steps / per_iter))
-    k = min(k, total_iters)
-    if pc.lr_schedule == "linear" and pc.schedule_updates == 0:
-        config = dataclasses.replace(config, ppo=dataclasses.replace(pc, schedule_updates=total_iters))
     # Native physics is one host callback over the whole batch, which XLA runs on the
     # first device (gathering the batch there), so "every device" means one for it; an
     # explicit count still works (the policy and the update are sharded; tests use it).
     devices = 1 if tc.devices == 0 and env.physics.impl == "native" else tc.devices
-    mesh = make_mesh(devices, tc.num_envs)
-    vec = wrappers.VecEnv(env, tc.num_envs, tc.reset_pool)
-    return Setup(config, env, vec, num_unrolls, k, per_iter, total_iters, mesh)
+    mesh = sharding.make_mesh(devices, tc.num_envs)
+    program = registry.get(tc.algo).program(config.learner, env, tc, functools.partial(sharding.constraint, mesh))
+    config = dataclasses.replace(config, learner=program.config)
+    per_iter = program.source.steps_per_collect
+    total_iters = max(1, math.ceil(tc.total_steps / per_iter))
+    k = min(tc.iterations_per_chunk or program.iterations_per_chunk, total_iters)
+    return Setup(config, env, program, k, per_iter, total_iters, mesh)
 
 
 def init_state(setup: Setup, seed: int | jax.Array) -> TrainState:
     """Fresh training state for one seed (``seed`` may be traced, for vmapping)."""
-    pc = setup.config.ppo
     key = jax.random.PRNGKey(seed)
-    k_learn, k_env, key = jax.random.split(key, 3)
-    env_state = setup.vec.reset(k_env)
-    shapes = {k: tuple(v.shape[1:]) for k, v in env_state.obs.items()}
-    learner = ppo.init(k_learn, shapes, setup.env.action_size, pc)
-    carry = ppo.initial_carry(pc, (setup.config.train.num_envs,))
-    return TrainState(learner, env_state, carry, key, jnp.zeros((), jnp.int32))
+    k_learn, k_source, key = jax.random.split(key, 3)
+    source = setup.program.source.init(k_source)
+    learner = setup.program.learner.init(k_learn)
+    return TrainState(learner, source, key, jnp.zeros((), jnp.int32))
 
 
-def _rollout(setup: Setup, ts: TrainState, axis_names: tuple[str, ...]):
-    """``num_unrolls`` unrolls of ``unroll_length`` steps -> ([S, T] batch, new state, stats)."""
-    pc = setup.config.ppo
-    a_size = setup.env.action_size
-    vec = setup.vec
-
-    def env_step(carry, _):
-        env_state, pcarry, key = carry
-        key, k_act = jax.random.split(key)
-        reset = env_state.terminated | env_state.truncated
-        action, out, pcarry = ppo.act(ts.learner, env_state.obs, k_act, pc, a_size, pcarry, reset)
-        nxt = vec.step(env_state, action, axis_names)
-        step = dict(
-            obs=env_state.obs,
-            raw_action=out.raw_action,
-            log_prob=out.log_prob,
-            reward=nxt.reward,
-            terminated=nxt.terminated,
-            truncated=nxt.truncated,
-            final_obs=nxt.final_obs,
-            reset=reset,
-        )
-        stats = (nxt.done, nxt.stats.done_return, nxt.stats.done_length, nxt.stats.nan_reset, nxt.stats.done_metrics)
-        return (nxt, pcarry, key), (step, stats)
-
-    def unroll(carry, _):
-        carry0 = carry[1]
-        carry, (steps, stats) = jax.lax.scan(env_step, carry, None, length=pc.unroll_length)
-        return carry, (steps, carry0, stats)
-
-    init = (ts.env_state, ts.carry, ts.key)
-    (env_state, pcarry, key), (steps, carry0, stats) = jax.lax.scan(unroll, init, None, length=setup.num_unrolls)
-    # [U, T, N, ...] -> [U*N, T, ...]
-    to_seq = lambda x: jnp.swapaxes(x, 1, 2).reshape((-1, x.shape[1]) + x.shape[3:])  # noqa: E731
-    steps = jax.tree.map(to_seq, steps)
-    carry0 = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), carry0)
-    batch = ppo.Transition(**steps, carry0=carry0)
-    return batch, ts.replace(env_state=env_state, carry=pcarry, key=key), stats
-
-
-def _summarise(stats) -> dict[str, jax.Array]:
-    done, ret, length, nan, metrics = stats
-    n = done.sum()
-    safe = jnp.maximum(n, 1)
-    out = {
-        "episodes": n,
-        "episode_return": jnp.where(n > 0, (ret * done).sum() / safe, jnp.nan),
-        "episode_length": jnp.where(n > 0, (length * done).sum() / safe, jnp.nan),
-        "nan_resets": nan.sum(),
-    }
-    for k, v in metrics.items():
-        out[f"final_{k}"] = jnp.where(n > 0, (v * done).sum() / safe, jnp.nan)
-    return out
+def collect(setup: Setup, ts: TrainState, axis_names: tuple[str, ...] = ()):
+    """One iteration's batch from the program's source: ``(batch, state after collecting, summary)``."""
+    batch, source, key, summary = setup.program.source.collect(ts.source, ts.learner, ts.key, axis_names)
+    return batch, ts.replace(source=source, key=key), summary
 
 
 def _combine(chunk_metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
     """Aggregate per-iteration metrics over a chunk (episode means weighted by count)."""
-    eps = chunk_metrics["episodes"]
-    total = eps.sum()
+    eps = chunk_metrics.get("episodes")
+    total = eps.sum() if eps is not None else None
     out = {}
     for k, v in chunk_metrics.items():
-        if k == "episodes" or k == "nan_resets":
+        if k in ("episodes", "nan_resets"):
             out[k] = v.sum()
-        elif k.startswith("episode_") or k.startswith("final_"):
+        elif eps is not None and (k.startswith("episode_") or k.startswith("final_")):
             out[k] = jnp.where(total > 0, jnp.nansum(v * eps) / jnp.maximum(total, 1), jnp.nan)
         else:
             out[k] = v.mean()
     return out
 
 
-def _split_axis(setup: Setup, axis: int, size: int) -> Callable[[Any], Any] | None:
-    """A sharding constraint splitting ``axis`` (of ``size``) of every leaf over the mesh.
-
-    ``None`` on one device, or when ``size`` does not divide evenly (then XLA picks the
-    layout: same values, less parallel work).
-    """
-    n = setup.mesh.size
-    if n == 1 or size % n:
-        return None
-    sharding = jax.sharding.NamedSharding(setup.mesh, jax.sharding.PartitionSpec(*(None,) * axis, ENV_AXIS))
-    return lambda tree: jax.tree.map(lambda x: jax.lax.with_sharding_constraint(x, sharding), tree)
-
-
 def make_chunk_fn(setup: Setup, axis_names: tuple[str, ...] = ()) -> Callable[[TrainState], tuple[TrainState, dict]]:
-    """A pure function running ``iterations_per_chunk`` (rollout -> update) iterations."""
-    pc = setup.config.ppo
-    # On several devices, keep the update's batch work split like the rollout's: the
-    # [U*N, T] batch by sequence (one exchange per iteration, as its order is unroll-major)
-    # and each minibatch by sequence (local gradients, all-reduced by XLA). Inside the seed
-    # vmap the constraints apply per seed (vmap adds the unsplit seed axis).
-    split_batch = _split_axis(setup, 0, pc.num_sequences)
-    split_minibatches = _split_axis(setup, 1, pc.batch_size)
+    """A pure function running ``iterations_per_chunk`` (collect -> update) iterations."""
+    # On several devices, keep the update's batch split like the rollout's: by sequence
+    # (one exchange per iteration, as its order is unroll-major). Inside the seed vmap the
+    # constraint applies per seed (vmap adds the unsplit seed axis).
+    split_batch = sharding.constraint(setup.mesh, 0, setup.program.source.batch_sequences)
+    learner = setup.program.learner
 
     def iteration(ts: TrainState, _):
-        batch, ts, stats = _rollout(setup, ts, axis_names)
+        batch, ts, summary = collect(setup, ts, axis_names)
         if split_batch is not None:
             batch = split_batch(batch)
-        learner, metrics = ppo.update(ts.learner, batch, pc, setup.env.action_size, split_minibatches)
-        metrics.update(_summarise(stats))
-        return ts.replace(learner=learner, iteration=ts.iteration + 1), metrics
+        key, k_update = jax.random.split(ts.key)
+        state, metrics = learner.update(ts.learner, batch, k_update)
+        if summary is not None:
+            metrics.update(summary.means())
+        return ts.replace(learner=state, key=key, iteration=ts.iteration + 1), metrics
 
     def chunk(ts: TrainState):
         ts, metrics = jax.lax.scan(iteration, ts, None, length=setup.iterations_per_chunk)
@@ -335,27 +132,17 @@ def make_chunk_fn(setup: Setup, axis_names: tuple[str, ...] = ()) -> Callable[[T
 def state_shardings(setup: Setup, like: TrainState) -> TrainState:
     """Where each leaf of a training state lives on ``setup.mesh`` (a pytree like ``like``).
 
-    Leaves of the env state and the policy carry with a ``num_envs`` axis (axis 0, or 1
-    under a seed axis) are split over :data:`ENV_AXIS`; everything else (learner, keys,
-    counters, and env leaves shared by the batch) is replicated. ``like`` may hold
+    The source's state is per env (the source declares its env count) and split over the
+    mesh; the learner, keys and counters are replicated. ``like`` may hold
     ``jax.ShapeDtypeStruct``s.
     """
     tc = setup.config.train
     env_axis = 0 if tc.num_seeds == 1 else 1
-    replicated = jax.sharding.NamedSharding(setup.mesh, jax.sharding.PartitionSpec())
-    split = jax.sharding.NamedSharding(setup.mesh, jax.sharding.PartitionSpec(*(None,) * env_axis, ENV_AXIS))
-
-    def per_env(x):
-        return split if x.ndim > env_axis and x.shape[env_axis] == tc.num_envs else replicated
-
-    rep = lambda tree: jax.tree.map(lambda _: replicated, tree)  # noqa: E731
-    return TrainState(
-        learner=rep(like.learner),
-        env_state=jax.tree.map(per_env, like.env_state),
-        carry=jax.tree.map(per_env, like.carry),
-        key=replicated,
-        iteration=replicated,
-    )
+    rep = sharding.replicated(setup.mesh)
+    num_envs = setup.program.source.num_envs
+    source = (sharding.per_env(setup.mesh, like.source, env_axis, num_envs) if num_envs
+              else jax.tree.map(lambda _: rep, like.source))
+    return TrainState(learner=jax.tree.map(lambda _: rep, like.learner), source=source, key=rep, iteration=rep)
 
 
 def compile_chunk(setup: Setup, num_seeds: int, like: TrainState | None = None):
@@ -366,8 +153,8 @@ def compile_chunk(setup: Setup, num_seeds: int, like: TrainState | None = None):
     """
     fn = make_chunk_fn(setup) if num_seeds == 1 else jax.vmap(make_chunk_fn(setup, (SEED_AXIS,)), axis_name=SEED_AXIS)
     shardings = state_shardings(setup, like if like is not None else jax.eval_shape(_init_fn(setup)))
-    replicated = jax.sharding.NamedSharding(setup.mesh, jax.sharding.PartitionSpec())
-    return jax.jit(fn, in_shardings=(shardings,), out_shardings=(shardings, replicated), donate_argnums=0)
+    rep = sharding.replicated(setup.mesh)
+    return jax.jit(fn, in_shardings=(shardings,), out_shardings=(shardings, rep), donate_argnums=0)
 
 
 def _init_fn(setup: Setup) -> Callable[[], TrainState]:
@@ -391,29 +178,11 @@ def place(setup: Setup, state: TrainState) -> TrainState:
     return jax.device_put(state, state_shardings(setup, state), may_alias=False)
 
 
-# --- evaluation -------------------------------------------------------------------
-
-
-def evaluate(setup: Setup, learner: ppo.PPOState, key: jax.Array, num_envs: int, deterministic: bool = True):
-    """Mean/std return of one episode per env with the (deterministic) policy."""
-    pc = setup.config.ppo
-    vec = wrappers.VecEnv(setup.env, num_envs)
-    a_size = setup.env.action_size
-
-    def body(carry, _):
-        state, pcarry, key, ret, finished = carry
-        key, k = jax.random.split(key)
-        reset = state.terminated | state.truncated
-        action, _, pcarry = ppo.act(learner, state.obs, k, pc, a_size, pcarry, reset, deterministic)
-        state = vec.step(state, action)
-        ret = jnp.where(finished, ret, ret + state.reward)
-        return (state, pcarry, key, ret, finished | state.done), None
-
-    key, k_env = jax.random.split(key)
-    state = vec.reset(k_env)
-    init = (state, ppo.initial_carry(pc, (num_envs,)), key, jnp.zeros(num_envs), jnp.zeros(num_envs, bool))
-    (_, _, _, ret, _), _ = jax.lax.scan(body, init, None, length=setup.env.episode_length)
-    return ret
+def evaluate(setup: Setup, learner_state: Any, key: jax.Array) -> dict[str, jax.Array]:
+    """The program's evaluation of one seed's learner state: ``{name: per-episode values}``."""
+    if setup.program.evaluate is None:
+        raise ValueError(f"--algo {setup.config.train.algo} has no evaluation")
+    return setup.program.evaluate(learner_state, key)
 
 
 # --- outer loop -------------------------------------------------------------------
@@ -489,6 +258,15 @@ def train(
             file=sys.stderr,
             flush=True,
         )
+    if tc.eval_at_start and iteration == 0 and setup.program.evaluate is not None:
+        rows = [{"seed": tc.seed + s, "iteration": 0, "env_steps": 0, "wall_s": time.time() - t_start}
+                for s in range(tc.num_seeds)]
+        _attach_eval(setup, state, rows)
+        history.extend(rows)
+        if logger is not None:
+            logger.log(rows)
+        if verbose:
+            _progress(rows, 0, setup, float("nan"), None, 0)
     while iteration < setup.total_iterations:
         t0 = time.time()
         state, metrics = chunk(state)
@@ -503,7 +281,7 @@ def train(
             steady_from = iteration
         for s, row in enumerate(rows):
             row.update(seed=tc.seed + s, iteration=iteration, env_steps=env_steps, wall_s=time.time() - t_start, steps_per_s=sps)
-        if tc.eval_every_chunks and chunks_done % tc.eval_every_chunks == 0:
+        if tc.eval_every_chunks and chunks_done % tc.eval_every_chunks == 0 and setup.program.evaluate is not None:
             _attach_eval(setup, state, rows)
         history.extend(rows)
         if logger is not None:
@@ -514,13 +292,13 @@ def train(
             _progress(rows, iteration, setup, sps, t_loop, steady_from)
         if stop_after_chunks is not None and chunks_done >= stop_after_chunks:
             break
-    if tc.eval_at_end and history and "eval_return" not in history[-1]:
+    if tc.eval_at_end and history and setup.program.evaluate is not None and not _has_eval(history[-1]):
         last = history[-tc.num_seeds :]
         _attach_eval(setup, state, last)
         if verbose:
             for r in last:
-                print(f"eval seed {int(r['seed'])}: return {r['eval_return']:.2f} +- {r['eval_return_std']:.2f} "
-                      f"({tc.eval_envs} episodes, deterministic policy)", file=sys.stderr, flush=True)
+                scores = ", ".join(f"{k[5:]} {r[k]:.3f} +- {r[k + '_std']:.3f}" for k in _eval_keys(r))
+                print(f"eval seed {int(r['seed'])}: {scores} ({_eval_size(setup)})", file=sys.stderr, flush=True)
         if logger is not None:
             logger.rewrite_last(last)
     if logger is not None:
@@ -529,36 +307,54 @@ def train(
     return TrainResult(state, history, out, setup)
 
 
+def _eval_keys(row: dict[str, Any]) -> list[str]:
+    return [k for k in row if k.startswith("eval_") and not k.endswith("_std")]
+
+
+def _has_eval(row: dict[str, Any]) -> bool:
+    return bool(_eval_keys(row))
+
+
+def _eval_size(setup: Setup) -> str:
+    return "deterministic policy" if setup.config.train.algo == "ppo" else "evaluation"
+
+
 @functools.lru_cache(maxsize=8)
 def _eval_fn(setup: Setup):
-    # one compiled evaluation per setup (Setup hashes by identity)
-    return jax.jit(lambda learner, key: evaluate(setup, learner, key, setup.config.train.eval_envs))
+    # one compiled evaluation per setup (Setup hashes by identity); seeds vmapped, one key for all
+    fn = functools.partial(evaluate, setup)
+    if setup.config.train.num_seeds > 1:
+        fn = jax.vmap(fn, in_axes=(0, None))
+    return jax.jit(fn)
 
 
 def _attach_eval(setup: Setup, state: TrainState, rows: list[dict[str, Any]]) -> None:
+    """Evaluate every seed's learner and add ``eval_<name>`` (mean) and ``eval_<name>_std`` to its row."""
     tc = setup.config.train
-    ev = _eval_fn(setup)
+    out = jax.device_get(_eval_fn(setup)(state.learner, jax.random.PRNGKey(10_000 + rows[0]["iteration"])))
     for s, row in enumerate(rows):
-        learner = state.learner if tc.num_seeds == 1 else jax.tree.map(lambda x: x[s], state.learner)
-        ret = np.asarray(ev(learner, jax.random.PRNGKey(10_000 + row["iteration"])))
-        row["eval_return"] = float(ret.mean())
-        row["eval_return_std"] = float(ret.std())
+        for name, values in out.items():
+            v = np.asarray(values if tc.num_seeds == 1 else values[s])
+            row[f"eval_{name}"] = float(v.mean())
+            row[f"eval_{name}_std"] = float(v.std())
 
 
 def _progress(rows, iteration, setup: Setup, sps, t_loop, steady_from) -> None:
     total = setup.total_iterations
-    rets = [r["episode_return"] for r in rows if not math.isnan(r["episode_return"])]
+    rets = [r["episode_return"] for r in rows if not math.isnan(r.get("episode_return", math.nan))]
     ret = f"{np.mean(rets):8.2f}" if rets else "       -"
     done_iters = iteration - steady_from
-    if done_iters > 0:
+    if t_loop is not None and done_iters > 0:
         per_iter = (time.time() - t_loop) / done_iters
         eta = _fmt_time(per_iter * (total - iteration))
     else:
         eta = "?"
-    extra = f" | eval {np.mean([r['eval_return'] for r in rows]):8.2f}" if "eval_return" in rows[0] else ""
+    evals = "".join(f" | {k} {np.mean([r[k] for r in rows]):.3f}" for k in _eval_keys(rows[0]))
+    rate = f"{sps:>9,.0f} steps/s" if not math.isnan(sps) else "        - steps/s"
+    nan = int(sum(r.get("nan_resets", 0) for r in rows))
     print(
         f"[{100 * min(iteration, total) / total:5.1f}%] steps {iteration * setup.steps_per_iteration:>11,} | "
-        f"{sps:>9,.0f} steps/s | return {ret}{extra} | nan resets {int(sum(r['nan_resets'] for r in rows))} | ETA {eta}",
+        f"{rate} | return {ret}{evals} | nan resets {nan} | ETA {eta}",
         file=sys.stderr,
         flush=True,
     )

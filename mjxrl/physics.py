@@ -25,6 +25,7 @@ per-simulation model fields of the batch (``mj_setConst`` is rerun when needed).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.util
 from typing import Any, Literal, Mapping
 
@@ -130,6 +131,20 @@ def load(
         return Physics(mj_model=mj_model, model=None, n_substeps=n_substeps, impl=impl, sim=sim)
     model = mjx.put_model(mj_model, impl=impl)
     return Physics(mj_model=mj_model, model=model, n_substeps=n_substeps, impl=impl, solver_loop=solver_loop)
+
+
+def float32_matmuls(fn):
+    """Run ``fn`` (physics, rendering) at full float32 matmul precision, whatever the
+    caller's setting: on a GPU the default would use TF32 passes (10-bit mantissas).
+    Learners set their own precision (e.g. ``ppo.matmul_precision``)."""
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with jax.default_matmul_precision("highest"):
+            return fn(*args, **kwargs)
+
+    return wrapped
+
 
 
 def _strip_weak_types(tree):
@@ -242,6 +257,7 @@ def _mjx_inputs(data, fields: Mapping[str, jax.Array]):
     return data.replace(**{k: jnp.asarray(v, getattr(data, k).dtype) for k, v in fields.items()})
 
 
+@float32_matmuls
 def reset_data(phys: Physics, qpos: jax.Array, qvel: jax.Array | None = None, params: Params = None, **state: jax.Array):
     """Fresh data (MuJoCo's defaults) at (qpos, qvel) with every derived field computed.
 
@@ -261,6 +277,7 @@ def reset_data(phys: Physics, qpos: jax.Array, qvel: jax.Array | None = None, pa
     return _strip_weak_types(data)
 
 
+@float32_matmuls
 def set_state(phys: Physics, data, params: Params = None, **fields: jax.Array):
     """Overwrite state fields (``time``, ``qpos``, ``qvel``, ``mocap_pos``, ...) and
     recompute every derived field (a full forward)."""
@@ -272,6 +289,7 @@ def set_state(phys: Physics, data, params: Params = None, **fields: jax.Array):
     return mjx.forward(_model(phys, params), _mjx_inputs(data, fields))
 
 
+@float32_matmuls
 def forward(phys: Physics, data, params: Params = None):
     """Full forward dynamics at the current state (no integration)."""
     if phys.impl == "native":
@@ -279,6 +297,7 @@ def forward(phys: Physics, data, params: Params = None):
     return mjx.forward(_model(phys, params), data)
 
 
+@float32_matmuls
 def step(
     phys: Physics,
     data,

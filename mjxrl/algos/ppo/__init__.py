@@ -1,0 +1,12 @@
+"""Proximal policy optimisation (Schulman et al. 2017): config, networks, losses, learner.
+
+``ppo.make(config, obs_spec, action_size)`` builds the :class:`~mjxrl.learner.Learner`;
+``ppo.program`` is the training program the engine runs for ``--algo ppo``.
+"""
+
+from mjxrl.algos.ppo.config import PPOConfig
+from mjxrl.algos.ppo.learner import ActOutput, PPOState, make, optimizer
+from mjxrl.algos.ppo.losses import UpdateData, gae
+from mjxrl.algos.ppo.program import program
+
+__all__ = ["ActOutput", "PPOConfig", "PPOState", "UpdateData", "gae", "make", "optimizer", "program"]

@@ -1,0 +1,93 @@
+"""PPO hyperparameters (one frozen dataclass; ``--set ppo.<field>=...`` on the CLI)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from mjxrl import nets
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyperparameters.
+
+    Defaults are a CPU-sized CheetahRun configuration (Brax/Playground's GPU config is
+    unroll 30, batch 1024 x 32 minibatches, 16 epochs, policy 4x32, value 5x256,
+    discount 0.995: too heavy for a 2-core CPU).
+    """
+
+    unroll_length: int = 20
+    batch_size: int = 64  # sequences per minibatch
+    num_minibatches: int = 8  # minibatches per epoch: an update batch is batch_size x num_minibatches sequences
+    num_updates_per_batch: int = 4
+    learning_rate: float = 1e-3
+    lr_schedule: Literal["constant", "linear"] = "constant"
+    schedule_updates: int = 0
+    entropy_cost: float = 1e-2
+    discounting: float = 0.99
+    gae_lambda: float = 0.95
+    reward_scaling: float = 1.0
+    objective: Literal["clip", "kl"] = "clip"
+    clipping_epsilon: float = 0.3
+    kl_target: float = 0.01
+    kl_coef_init: float = 1.0
+    value_clipping: float = 0.0
+    value_cost: float = 0.5
+    normalize_advantage: bool = True
+    # when GAE advantages and value targets are computed: "minibatch" (default, as Brax PPO)
+    # at every minibatch step with the current critic, normalised per minibatch: the critic
+    # gets a fresh lambda-return backup every step instead of one per update, which matters
+    # at long horizons (discount 0.995) with few updates; "batch" once per update with the
+    # rollout's critic, normalised over the batch (CheetahRun main job, 2 seeds: eval
+    # 332 / 531 with "batch", 585 / 500 with "minibatch"; benchmarks/NOTES.md)
+    advantages: Literal["batch", "minibatch"] = "minibatch"
+    normalize_observations: bool = True
+    max_grad_norm: float = 1.0
+    policy_hidden: tuple[int, ...] = (64, 64)
+    value_hidden: tuple[int, ...] = (128, 128)
+    activation: str = "swish"
+    recurrent: bool = False
+    lstm_size: int = 64
+    action_squash: Literal["tanh", "clip"] = "tanh"
+    policy_obs_key: str = "state"
+    value_obs_key: str = "state"
+    # matmul precision of the learner's networks (acting and updating): "highest" is float32;
+    # "high" lets GPUs use TF32 tensor cores (about 3x faster matmuls, 10-bit mantissa inputs),
+    # "default" is the platform's default (bf16 passes on TPU). Physics is not affected.
+    matmul_precision: Literal["highest", "high", "default"] = "highest"
+    # dtype of the MLP networks' matmuls and activations (parameters, optimiser, losses and
+    # log-probabilities stay float32): "bfloat16" for the update's memory- and math-bound
+    # value MLP on a GPU (benchmarks/NOTES.md, issue-8 entry 17); not for recurrent policies
+    compute_dtype: Literal["float32", "bfloat16"] = "float32"
+    # optimise all network parameters as one flat vector: the same update up to float
+    # rounding (Adam is elementwise; measured 9e-8 after one step), but each minibatch step
+    # carries 3 buffers instead of 3 per weight array through the update loop: ~22 % fewer
+    # HLO ops in a CheetahRun chunk, fewer small kernels and copies per step on a GPU
+    flat_optimizer: bool = True
+
+    @property
+    def num_sequences(self) -> int:
+        """Sequences per update batch."""
+        return self.batch_size * self.num_minibatches
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` on values that cannot work."""
+        for name in ("unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ppo.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 < self.discounting <= 1.0:
+            raise ValueError(f"ppo.discounting must be in (0, 1], got {self.discounting}")
+        if not 0.0 <= self.gae_lambda <= 1.0:
+            raise ValueError(f"ppo.gae_lambda must be in [0, 1], got {self.gae_lambda}")
+        if self.learning_rate <= 0:
+            raise ValueError(f"ppo.learning_rate must be > 0, got {self.learning_rate}")
+        nets.activation(self.activation)
+        if self.advantages not in ("batch", "minibatch"):
+            raise ValueError(f"ppo.advantages must be 'batch' or 'minibatch', got {self.advantages!r}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"ppo.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        if self.compute_dtype != "float32" and self.recurrent:
+            raise ValueError("ppo.compute_dtype='bfloat16' covers MLP networks only; use float32 with recurrent=True")
+        if self.matmul_precision not in ("highest", "high", "default"):
+            raise ValueError(f"ppo.matmul_precision must be one of highest, high, default; got {self.matmul_precision!r}")

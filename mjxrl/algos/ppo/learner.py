@@ -1,0 +1,174 @@
+"""PPO as a :class:`~mjxrl.learner.Learner`: ``make(config, obs_spec, action_size)``.
+
+Clipped surrogate (``objective="clip"``) or adaptive KL penalty (``objective="kl"``,
+Schulman et al. 2017, sec. 4: beta doubles when KL > 1.5 target and halves when
+KL < target / 1.5, after every update). GAE bootstraps truncated steps from the
+pre-reset observation ``final_obs`` and cuts traces at every episode end. The policy is
+a squashed Gaussian (``tanh`` or ``clip``) over an MLP or an LSTM core; the value is an
+MLP (it may read a different observation key, e.g. privileged physical state).
+Observation statistics (Brax's ``running_statistics``) live in the learner state.
+
+The batch is ``[S, T]`` sequences (S = ``batch_size * num_minibatches``) so that the
+recurrent policy can be replayed through its sequences; minibatches are sets of
+``batch_size`` sequences.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from brax.training.acme import running_statistics
+from flax import struct
+from jax.flatten_util import ravel_pytree
+
+from mjxrl import learner as learner_lib
+from mjxrl import nets, optim, rollout
+from mjxrl.algos.ppo import losses, networks
+from mjxrl.algos.ppo.config import PPOConfig
+
+
+@struct.dataclass
+class PPOState:
+    """Everything PPO needs to continue: params, optimiser, normaliser, counters (keys come with each call)."""
+
+    params: dict[str, Any]
+    opt_state: optax.OptState
+    normalizer: running_statistics.RunningStatisticsState
+    kl_coef: jax.Array
+    updates: jax.Array
+
+
+@struct.dataclass
+class ActOutput:
+    """What a rollout stores about each action (``Transition.extras``)."""
+
+    raw_action: jax.Array
+    log_prob: jax.Array
+
+
+def optimizer(config: PPOConfig) -> optax.GradientTransformation:
+    """Adam with optional global-norm clipping and a linear learning-rate decay."""
+    lr: Any = config.learning_rate
+    if config.lr_schedule == "linear":
+        lr = optax.linear_schedule(config.learning_rate, 0.0, max(1, config.schedule_updates))
+    chain = [optax.adam(lr)]
+    if config.max_grad_norm > 0:
+        chain.insert(0, optax.clip_by_global_norm(config.max_grad_norm))
+    return optax.chain(*chain)
+
+
+def _shapes(obs_spec: Any) -> Any:
+    """Shapes of an observation spec: a dict of arrays / ShapeDtypeStructs / shapes, or one of them."""
+    to_shape = lambda v: tuple(v) if isinstance(v, (tuple, list)) else tuple(v.shape)  # noqa: E731
+    if isinstance(obs_spec, dict):
+        return {k: to_shape(v) for k, v in obs_spec.items()}
+    return to_shape(obs_spec)
+
+
+def make(
+    config: PPOConfig,
+    obs_spec: Any,
+    action_size: int,
+    constrain_minibatches: Callable[[Any], Any] | None = None,
+) -> learner_lib.Learner:
+    """A PPO learner for observations like ``obs_spec`` and ``action_size`` actions in [-1, 1].
+
+    Args:
+      config: hyperparameters (validated here).
+      obs_spec: the observation's shapes: a dict ``{key: shape or array or ShapeDtypeStruct}``
+        (the policy reads ``config.policy_obs_key``, the value ``config.value_obs_key``)
+        or a single one for flat observations (both read it).
+      action_size: action dimensions.
+      constrain_minibatches: optional, value-preserving: applied to each epoch's
+        shuffled minibatches (leading axes ``[num_minibatches, batch_size]``); a caller
+        running on several devices passes a sharding constraint on axis 1 so that each
+        device computes the gradient of its part of every minibatch.
+    """
+    config.validate()
+    shapes = _shapes(obs_spec)
+    if isinstance(shapes, dict):
+        for k in {config.policy_obs_key, config.value_obs_key}:
+            if k not in shapes:
+                raise ValueError(f"observation key {k!r} not produced by the env; available: {', '.join(shapes)} "
+                                 f"(set ppo.policy_obs_key / ppo.value_obs_key)")
+        norm_spec: Any = {k: jax.ShapeDtypeStruct(s, jnp.float32) for k, s in shapes.items() if len(s) == 1}
+    else:
+        norm_spec = jax.ShapeDtypeStruct(shapes, jnp.float32)
+    opt = optimizer(config)
+
+    def init(key: jax.Array) -> PPOState:
+        k_pi, k_v = jax.random.split(key)
+        params = networks.init_params(k_pi, k_v, config, shapes, action_size)
+        return PPOState(
+            params=params,
+            opt_state=opt.init(ravel_pytree(params)[0] if config.flat_optimizer else params),
+            normalizer=running_statistics.init_state(norm_spec),
+            kl_coef=jnp.asarray(config.kl_coef_init, jnp.float32),
+            updates=jnp.zeros((), jnp.int32),
+        )
+
+    def act(state: PPOState, obs: Any, carry: Any, key: jax.Array, deterministic: bool = False):
+        reset = jnp.zeros(networks.select(obs, config.policy_obs_key).shape[:-1], bool)  # the caller resets carry
+        with jax.default_matmul_precision(config.matmul_precision):
+            carry, (mean, std) = networks.policy_step(state.params["policy"], state.normalizer, config, action_size,
+                                                      carry, obs, reset)
+        raw = mean if deterministic else mean + std * jax.random.normal(key, mean.shape)
+        return nets.squash(raw, config.action_squash), ActOutput(raw, nets.gaussian_log_prob(raw, mean, std)), carry
+
+    def update(state: PPOState, batch: rollout.Transition, key: jax.Array):
+        with jax.default_matmul_precision(config.matmul_precision):
+            return _update(config, opt, action_size, constrain_minibatches, state, batch, key)
+
+    return learner_lib.Learner(init=init, update=update, act=act,
+                               initial_carry=lambda shape: networks.initial_carry(config, shape))
+
+
+def _prepare(config: PPOConfig, action_size: int, state: PPOState, batch: rollout.Transition) -> losses.UpdateData:
+    """What every minibatch step needs, computed once with the rollout's networks."""
+    reward = batch.reward * config.reward_scaling
+    value = networks.value(state.params["value"], state.normalizer, config, batch.obs)
+    next_value = networks.value(state.params["value"], state.normalizer, config, batch.final_obs)
+    old_mean, old_std = networks.replay_policy(state.params["policy"], state.normalizer, config, action_size,
+                                               batch.obs, batch.reset, batch.carry0)
+    data = losses.UpdateData(batch=batch, reward=reward, old_value=value, next_value=next_value, old_mean=old_mean,
+                             old_std=old_std)
+    if config.advantages == "batch":
+        adv, targets = losses.batch_advantages(config, batch, reward, value, next_value)
+        data = data.replace(advantages=adv, value_targets=targets)
+    return data
+
+
+def _stats_obs(normalizer, obs):
+    """The observations the running statistics track (1-D dict entries, or the flat array)."""
+    if isinstance(normalizer.mean, dict):
+        return {k: obs[k] for k in normalizer.mean}
+    return obs
+
+
+def _update(config, opt, action_size, constrain_minibatches, state: PPOState, batch: rollout.Transition, key):
+    n_seq = batch.reward.shape[0]
+    if n_seq != config.num_sequences:
+        raise ValueError(f"PPO got {n_seq} sequences; ppo.batch_size x ppo.num_minibatches = {config.num_sequences}")
+    if config.normalize_observations:
+        state = state.replace(normalizer=running_statistics.update(state.normalizer, _stats_obs(state.normalizer, batch.obs)))
+    data = _prepare(config, action_size, state, batch)
+    # optimise `params` as given or as one flat vector (see PPOConfig.flat_optimizer)
+    params, unravel = ravel_pytree(state.params) if config.flat_optimizer else (state.params, lambda p: p)
+    loss = lambda p, mb: losses.loss(unravel(p), state.normalizer, state.kl_coef, config, action_size, mb)  # noqa: E731
+    params, opt_state, metrics = optim.epochs(opt, loss, params, state.opt_state, data, key,
+                                              config.num_updates_per_batch, config.num_minibatches,
+                                              constrain_minibatches)
+    metrics = jax.tree.map(jnp.mean, metrics)
+    kl_coef = state.kl_coef
+    if config.objective == "kl":
+        kl = metrics["kl"]
+        kl_coef = jnp.where(kl > 1.5 * config.kl_target, kl_coef * 2.0, kl_coef)
+        kl_coef = jnp.where(kl < config.kl_target / 1.5, kl_coef / 2.0, kl_coef)
+    metrics["kl_coef"] = kl_coef
+    metrics["value_mean"] = data.old_value.mean()
+    new = state.replace(params=unravel(params), opt_state=opt_state, kl_coef=kl_coef,
+                        updates=state.updates + 1)
+    return new, metrics

@@ -1,0 +1,38 @@
+"""``--algo ppo``: PPO on its own on-policy unrolls, evaluated by deterministic returns."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable
+
+import jax
+
+from mjxrl import core, rollout, wrappers
+from mjxrl import program as program_lib
+from mjxrl.algos.ppo.config import PPOConfig
+from mjxrl.algos.ppo.learner import make
+
+
+def program(config: PPOConfig, env: core.Env, train: Any,
+            constrain: Callable[[int, int], Callable[[Any], Any] | None]) -> program_lib.Program:
+    """PPO on ``train.num_envs`` envs; ``constrain(axis, size)`` is the engine's sharding hook."""
+    if config.num_sequences % train.num_envs:
+        raise ValueError(
+            f"ppo.batch_size * ppo.num_minibatches = {config.num_sequences} must be a multiple of train.num_envs "
+            f"= {train.num_envs}; change one of them"
+        )
+    num_unrolls = config.num_sequences // train.num_envs
+    per_iteration = num_unrolls * config.unroll_length * train.num_envs
+    if config.lr_schedule == "linear" and config.schedule_updates == 0:
+        config = dataclasses.replace(config, schedule_updates=max(1, math.ceil(train.total_steps / per_iteration)))
+    obs_spec = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
+    learner = make(config, obs_spec, env.action_size, constrain(1, config.batch_size))
+    vec = wrappers.VecEnv(env, train.num_envs, train.reset_pool)
+
+    def evaluate(learner_state, key):
+        return {"return": rollout.evaluate_returns(env, learner, learner_state, key, train.eval_envs)}
+
+    chunk = max(1, math.ceil(env.episode_length / (num_unrolls * config.unroll_length)))
+    source = program_lib.on_policy(vec, learner, num_unrolls, config.unroll_length)
+    return program_lib.Program(learner, source, evaluate, chunk, config)
