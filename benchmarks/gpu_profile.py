@@ -10,7 +10,7 @@ Cases (``--cases``):
   * ``raw:<loop>``: ``--steps`` raw env steps at ``--envs`` with the solver loop ``<loop>``
     (``while`` = MJX's early-exit loop, ``scan`` = fixed trip count, see ``physics.solve``);
   * ``ppo:<loop>``: one PPO iteration with Playground's CheetahRun config (``--set`` overrides);
-  * ``update:<loop>``: the update of that iteration alone (``ppo.update`` on one rollout's batch).
+  * ``update:<loop>``: the update of that iteration alone (the learner's ``update`` on one rollout's batch).
 
 ``--env-set`` / ``--train-set`` override the env and train configs (``ls_iterations=4``,
 ``reset_pool=4``). Ops are also summed by kind (GEMMs, copies, the rest).
@@ -134,10 +134,10 @@ def _profile_update(setup, state, trace_dir: str, extra: dict[str, Any]) -> dict
     from mjxrl import loops
     from mjxrl.algos import ppo
 
-    pc = setup.config.ppo
-    batch = _block(jax.jit(lambda ts: loops._rollout(setup, ts, ())[0])(state))  # noqa: SLF001
+    batch = _block(jax.jit(lambda ts: loops.collect(setup, ts)[0])(state))
     t = time.perf_counter()
-    update = jax.jit(lambda learner, b: ppo.update(learner, b, pc, setup.env.action_size)).lower(state.learner, batch).compile()
+    update = jax.jit(lambda learner, b: setup.program.learner.update(learner, b, jax.random.PRNGKey(0))).lower(
+        state.learner, batch).compile()
     compile_s = time.perf_counter() - t
     _block(update(state.learner, batch))
 

@@ -67,7 +67,7 @@ def ours_time_to_return(target: float, num_envs: int, max_steps: int, eval_every
         loops._attach_eval(setup, state, [row])  # noqa: SLF001
         curve.append((time.perf_counter() - t0, iteration * setup.steps_per_iteration, row["eval_return"]))
         print(f"  ours   {curve[-1][0]:7.1f}s {curve[-1][1]:>10,} steps  eval {row['eval_return']:7.1f}", flush=True)
-    return _summary(curve, target, setup.config.ppo.__dict__ | {"num_envs": num_envs, "impl": setup.env.physics.impl})
+    return _summary(curve, target, setup.config.learner.__dict__ | {"num_envs": num_envs, "impl": setup.env.physics.impl})
 
 
 def anchor_time_to_return(target: float, num_envs: int, steps: int, evals: int, ppo_cfg: dict) -> dict[str, Any]:

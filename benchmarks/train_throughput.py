@@ -211,7 +211,7 @@ def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, itera
     run_s = time.perf_counter() - t
     steps = chunks * setup.iterations_per_chunk * setup.steps_per_iteration
     # where the time goes: the rollout alone (policy + env), the rest is the update
-    rollout = jax.jit(lambda ts: loops._rollout(setup, ts, ())[0].reward).lower(state).compile()  # noqa: SLF001
+    rollout = jax.jit(lambda ts: loops.collect(setup, ts)[0].reward).lower(state).compile()
     _block(rollout(state))
     t = time.perf_counter()
     _block(rollout(state))

@@ -10,7 +10,10 @@ per-seed curves, final means and 95% confidence intervals, a PNG, and a printed 
 * ``fig4``: learning curves with and without stabilisation.
 * ``fig5``: delta sweep {0, 0.1, 1.5, 10, 100}.
 
-The seeds of a method run vmapped in one jitted program. ``--quick`` (3 seeds, 6K
+Each variant is one ``loops.train`` run of ``--algo exploration`` (seeds vmapped in one
+jitted program) in its own run folder under ``<out>/<exp>/runs/<task>/<variant>``
+(config, metrics.csv, TensorBoard, checkpoints after every evaluation): ``--resume``
+continues killed runs from their last checkpoint and skips finished ones. ``--quick`` (3 seeds, 6K
 samples, a 64-unit model, 50 evaluation episodes) runs on a CPU in minutes; the default
 is the paper's setting (20 seeds, 100K samples, 256-unit model, 25 model batches per
 episode, 500 evaluation episodes), sized for one GPU.
@@ -19,6 +22,7 @@ Usage::
 
     python -m experiments.adversarial_exploration fig2 --tasks FetchReach --quick
     python -m experiments.adversarial_exploration fig2 --tasks FetchPush   # on the GPU
+    python -m experiments.adversarial_exploration fig2 --tasks FetchPush --resume   # after a kill
 """
 
 from __future__ import annotations
@@ -34,16 +38,15 @@ from typing import Any
 import jax
 import numpy as np
 
-import mjxrl
-from mjxrl import demos as demos_lib
-from mjxrl.algos import active_exploration as ae
+from mjxrl import config as config_lib
+from mjxrl import loops
+from mjxrl.algos import exploration as ae
 from mjxrl.algos import inverse_dynamics as idm
 
 TASKS = ("FetchReach", "FetchPush", "FetchPickAndPlace", "FetchSlide", "HandReach")
 EXPERIMENTS = ("fig2", "fig3", "fig4", "fig5")
 DELTAS = (0.0, 0.1, 1.5, 10.0, 100.0)
 RESULTS = pathlib.Path(__file__).parent / "results"
-DEMO_CACHE = pathlib.Path.home() / ".cache" / "mjxrl" / "demos"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,19 +54,24 @@ class Budget:
     """Run size: the paper's (default) or ``--quick``."""
 
     seeds: int = 20
-    train_demos: int = 1000
-    eval_demos: int = 500
+    num_envs: int = 41  # episodes per round (Table 1: T_P = 2050 = 41 x 50)
+    total_samples: int = 100_000  # Table 1: 200 iterations x 10 episodes x 50 steps
+    eval_every: int = 10_000
     config: ae.ExplorationConfig = ae.ExplorationConfig()
+
+    def rounds_per_eval(self, horizon: int) -> int:
+        """Rounds between evaluations (``eval_every`` rounded to whole rounds, >= 1)."""
+        return max(1, round(self.eval_every / (self.num_envs * horizon)))
 
 
 def quick_budget() -> Budget:
     """CPU-sized: 3 seeds, 10 envs x 50 steps per round, 6K samples, small model."""
     cfg = ae.ExplorationConfig(
-        num_envs=10, total_samples=6000, eval_every=2000, model_batches_per_episode=5, warmup_samples=2000,
+        model_batches_per_episode=5, warmup_samples=2000, train_demos=200, eval_demos=50,
         model=idm.InverseDynamicsConfig(hidden=(64, 64, 64), lstm_size=64),
-        agent=dataclasses.replace(ae.default_ppo(), num_minibatches=10, num_updates_per_batch=4),
+        agent=dataclasses.replace(ae.default_agent(), num_updates_per_batch=4),
     )
-    return Budget(seeds=3, train_demos=200, eval_demos=50, config=cfg)
+    return Budget(seeds=3, num_envs=10, total_samples=6000, eval_every=2000, config=cfg)
 
 
 def task_config(budget: Budget, task: str) -> ae.ExplorationConfig:
@@ -74,41 +82,66 @@ def task_config(budget: Budget, task: str) -> ae.ExplorationConfig:
     return cfg
 
 
-def load_demos(env, task: str, budget: Budget, quick: bool):
-    """Train and held-out expert demonstrations (successful, non-trivial as in the paper),
-    collected once and cached under ``~/.cache/mjxrl/demos``."""
-    n = budget.train_demos + budget.eval_demos
-    path = DEMO_CACHE / f"{task}_{n}_seed0.npz"
-    if path.exists():
-        data = demos_lib.load(path, env=env, env_id=task)
-    else:
-        print(f"collecting {n} {task} demonstrations (cached at {path})", flush=True)
-        data, _ = demos_lib.collect(env, task, n, filter_trivial=True, seed=0, verbose=False)
-        demos_lib.save(data, path)
-    train, held_out = demos_lib.split(data, budget.eval_demos / n, seed=0)
-    return train, held_out
+def run_config(task: str, cfg: ae.ExplorationConfig, budget: Budget, devices: int = 0) -> loops.ExperimentConfig:
+    """The engine config of one variant: rounds of ``num_envs`` episodes, an evaluation
+    (and a checkpoint) every ``eval_every`` samples and one before training."""
+    horizon = 50  # every Fetch and HandReach episode
+    train = {"env_id": task, "algo": "exploration", "num_envs": budget.num_envs, "num_seeds": budget.seeds,
+             "total_steps": budget.total_samples, "iterations_per_chunk": budget.rounds_per_eval(horizon),
+             "eval_every_chunks": 1, "eval_at_start": True, "devices": devices}
+    return loops.make_config(train, config_lib.to_dict(cfg))
+
+
+def curves(run_dir: pathlib.Path, seeds: int) -> tuple[list[int], np.ndarray]:
+    """(samples, success (seeds, evals)) from a run folder's ``metrics.csv``."""
+    import csv
+
+    with (run_dir / "metrics.csv").open() as f:
+        rows = [r for r in csv.DictReader(f) if r.get("eval_success") not in (None, "")]
+    samples = sorted({int(float(r["env_steps"])) for r in rows})
+    first_seed = min(int(float(r["seed"])) for r in rows)
+    success = np.full((seeds, len(samples)), np.nan)
+    for r in rows:
+        success[int(float(r["seed"])) - first_seed, samples.index(int(float(r["env_steps"])))] = float(r["eval_success"])
+    return samples, success
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-." else "_" for c in name).strip("_")
 
 
 def run_methods(task: str, variants: dict[str, ae.ExplorationConfig], budget: Budget, quick: bool,
-                keep_losses: bool = False, on_result=None) -> dict[str, Any]:
-    """Train every named variant on ``task``; per-variant curves and summaries
-    (``on_result(runs)`` after each variant, so a killed run keeps the finished ones)."""
-    env = mjxrl.make(task)
-    train, held_out = load_demos(env, task, budget, quick)
-    out: dict[str, Any] = {}
+                out: pathlib.Path, keep_losses: bool = False, resume: bool = False, devices: int = 0,
+                on_result=None) -> dict[str, Any]:
+    """Train every named variant on ``task`` (one engine run each); per-variant curves and
+    summaries (``on_result(runs)`` after each variant, so a killed run keeps the finished ones)."""
+    results: dict[str, Any] = {}
     for name, cfg in variants.items():
-        problem = ae.make_problem(env, task, cfg, train, held_out)
-        res = ae.train(problem, budget.seeds, keep_losses=keep_losses, label=f"{task} {name}")
-        curves = np.asarray(res.success)
-        out[name] = {"method": cfg.method, "samples": res.samples, "success_per_seed": curves.tolist(),
-                     "mean": curves.mean(0).tolist(), "ci95": ci95(curves).tolist(), "final_mean": float(curves[:, -1].mean()),
-                     "final_ci95": float(ci95(curves)[-1]), "seconds": res.seconds,
-                     "config": _config_dict(cfg)}
+        cfg = dataclasses.replace(cfg, record_losses=keep_losses)
+        config = run_config(task, cfg, budget, devices)
+        run_dir = out / "runs" / task / _slug(name)
+        again = resume and (run_dir / "checkpoints").exists()
+        print(f"{task} {name}: {'resuming' if again else 'training'} in {run_dir}", flush=True)
+        t0 = time.perf_counter()
+        res = loops.train(config, out_dir=run_dir, resume=again)
+        seconds = time.perf_counter() - t0
+        samples, success = curves(run_dir, budget.seeds)
+        results[name] = {"method": cfg.method, "samples": samples, "success_per_seed": success.tolist(),
+                         "mean": success.mean(0).tolist(), "ci95": ci95(success).tolist(),
+                         "final_mean": float(success[:, -1].mean()), "final_ci95": float(ci95(success)[-1]),
+                         "seconds": seconds, "run_dir": str(run_dir), "config": _config_dict(cfg)}
         if keep_losses:
-            out[name]["batch_losses"] = res.batch_losses
+            per_round = [r["batch_losses"] for r in res.metrics if "batch_losses" in r]
+            results[name]["batch_losses"] = _stack_losses(per_round, budget.seeds)
         if on_result is not None:
-            on_result(out)
-    return out
+            on_result(results)
+    return results
+
+
+def _stack_losses(rows: list[np.ndarray], seeds: int) -> np.ndarray:
+    """Every sampled model loss as (seeds, rounds, batches, batch) from per-seed, per-chunk rows."""
+    per_seed = [np.concatenate(rows[s::seeds]) for s in range(seeds)]  # chunks in order, [rounds, batches, batch]
+    return np.stack(per_seed)
 
 
 def ci95(curves: np.ndarray) -> np.ndarray:
@@ -190,16 +223,16 @@ def variants_for(exp: str, cfg: ae.ExplorationConfig, methods: list[str]) -> dic
     if exp == "fig2":
         return {m: dataclasses.replace(cfg, method=m) for m in methods}
     if exp in ("fig3", "fig4"):
-        out = {"ours (w stab)": dataclasses.replace(cfg, method="ours"),
-               "ours (w/o stab)": dataclasses.replace(cfg, method="ours", stabilise=False)}
+        out = {"ours (w stab)": dataclasses.replace(cfg, method="adversarial"),
+               "ours (w/o stab)": dataclasses.replace(cfg, method="adversarial", stabilise=False)}
         if exp == "fig3":
             out["random"] = dataclasses.replace(cfg, method="random")
         return out
-    return {f"ours ({d:g})": dataclasses.replace(cfg, method="ours", delta=d) for d in DELTAS}
+    return {f"ours ({d:g})": dataclasses.replace(cfg, method="adversarial", delta=d) for d in DELTAS}
 
 
 def run_experiment(exp: str, task: str, budget: Budget, quick: bool, methods: list[str],
-                   out: pathlib.Path = RESULTS) -> pathlib.Path:
+                   out: pathlib.Path = RESULTS, resume: bool = False, devices: int = 0) -> pathlib.Path:
     """Run one experiment on one task; write its JSON and PNG, print its table."""
     cfg = task_config(budget, task)
     variants = variants_for(exp, cfg, methods)
@@ -209,7 +242,8 @@ def run_experiment(exp: str, task: str, budget: Budget, quick: bool, methods: li
         done = {k: {f: v for f, v in r.items() if f != "batch_losses"} for k, r in runs.items()}
         _write(exp, task, {**_meta(exp, task, budget, quick), "complete": False, "runs": done}, out)
 
-    runs = run_methods(task, variants, budget, quick, keep_losses=exp == "fig3", on_result=partial)
+    runs = run_methods(task, variants, budget, quick, out / exp, keep_losses=exp == "fig3", resume=resume,
+                       devices=devices, on_result=partial)
     payload = {**_meta(exp, task, budget, quick), "complete": True, "wall_seconds": time.perf_counter() - t0}
     folder = out / exp
     folder.mkdir(parents=True, exist_ok=True)
@@ -238,19 +272,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=0, help="0: the budget's (20, quick 3)")
     p.add_argument("--quick", action="store_true", help="CPU-sized budget")
     p.add_argument("--out", default=str(RESULTS), help="results folder (default experiments/results)")
+    p.add_argument("--resume", action="store_true", help="continue killed variants from their checkpoints")
+    p.add_argument("--devices", type=int, default=0, help="devices the envs are sharded over (0: every device)")
     args = p.parse_args(argv)
     tasks = [t for t in args.tasks.split(",") if t]
     bad = [t for t in tasks if t not in TASKS]
     if bad:
         p.error(f"unknown task(s) {', '.join(bad)}; valid: {', '.join(TASKS)}")
     methods = [m for m in args.methods.split(",") if m]
-    if any(m not in ae.METHODS for m in methods):
-        p.error(f"unknown method in {args.methods!r}; valid: {', '.join(ae.METHODS)}")
+    if any(ae.ALIASES.get(m, m) not in ae.METHODS for m in methods):
+        p.error(f"unknown method in {args.methods!r}; valid: {', '.join(ae.METHODS)} (ours = adversarial)")
     budget = quick_budget() if args.quick else Budget()
     if args.seeds:
         budget = dataclasses.replace(budget, seeds=args.seeds)
     for task in tasks:
-        run_experiment(args.experiment, task, budget, args.quick, methods, pathlib.Path(args.out))
+        run_experiment(args.experiment, task, budget, args.quick, methods, pathlib.Path(args.out), args.resume,
+                       args.devices)
     return 0
 
 

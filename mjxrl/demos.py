@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import pathlib
 import time
 from typing import Any
@@ -23,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxrl import core, experts
+from mjxrl import core, experts, rollout
 
 FORMAT_VERSION = 1
 # initial goal distance below which an episode is trivial (achieved goal: gripper for
@@ -83,7 +84,7 @@ def collect(
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     policy = experts.get(env_id, env)
     batch = min(batch, max(4 * episodes, 64))  # filters can keep few of a round
-    run = jax.jit(lambda k: experts.rollout(env, policy, k, batch))
+    run = jax.jit(lambda k: rollout.expert_episodes(env, policy, k, batch))
     parts, total, n_success, n_trivial, kept = [], 0, 0, 0, 0
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
@@ -192,3 +193,25 @@ def split(demos: Demos, test_fraction: float, seed: int) -> tuple[Demos, Demos]:
     order = np.random.default_rng(seed).permutation(len(demos))
     n_test = int(round(test_fraction * len(demos)))
     return demos.select(np.sort(order[n_test:])), demos.select(np.sort(order[:n_test]))
+
+
+CACHE = pathlib.Path.home() / ".cache" / "mjxrl" / "demos"
+
+
+def cached_split(env: core.Env, env_id: str, train: int, held_out: int, *, seed: int = 0,
+                 cache: pathlib.Path | None = None, verbose: bool = True) -> tuple[Demos, Demos]:
+    """``train`` and ``held_out`` successful, non-trivial expert episodes (the paper's
+    filter), collected once per (env, count, seed) and cached under ``cache`` (default
+    ``~/.cache/mjxrl/demos``), split reproducibly."""
+    n = train + held_out
+    path = (cache or CACHE) / f"{env_id}_{n}_seed{seed}.npz"
+    if path.exists():
+        data = load(path, env=env, env_id=env_id)
+    else:
+        if verbose:
+            print(f"collecting {n} {env_id} demonstrations (cached at {path})", flush=True)
+        data, _ = collect(env, env_id, n, filter_trivial=True, seed=seed, verbose=False)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        save(data, tmp)
+        os.replace(tmp, path)
+    return split(data, held_out / n, seed=seed)

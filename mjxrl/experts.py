@@ -341,32 +341,9 @@ def get(env_id: str, env: core.Env | None = None) -> Policy:
     return EXPERTS[env_id]
 
 
-def rollout(env: core.Env, policy: Policy, key: jax.Array, num_episodes: int):
-    """Run ``num_episodes`` full episodes of ``policy`` in parallel (jitted).
-
-    Returns ``(start_states, obs, actions, rewards, success)``: the reset states, then
-    per-step arrays with axes (episode, step, ...); ``obs`` has ``episode_length + 1``
-    entries (the reset observation first), ``success`` is the last step's metric.
-    """
-
-    def one(k):
-        k_reset, k_pol = jax.random.split(k)
-        start = env.reset(k_reset)
-
-        def body(s, kk):
-            a = policy(s.obs, kk)
-            nxt = env.step(s, a)
-            return nxt, (nxt.obs, a, nxt.reward, nxt.metrics["success"])
-
-        keys = jax.random.split(k_pol, env.episode_length)
-        _, (obs, acts, rews, succ) = jax.lax.scan(body, start, keys)
-        obs = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), start.obs, obs)
-        return start, obs, acts, rews, succ
-
-    return jax.jit(jax.vmap(one))(jax.random.split(key, num_episodes))
-
-
 def evaluate(env: core.Env, policy: Policy, key: jax.Array, num_episodes: int) -> float:
     """Fraction of episodes that end in success (the last step's ``success`` metric)."""
-    *_, succ = rollout(env, policy, key, num_episodes)
+    from mjxrl import rollout
+
+    *_, succ = jax.jit(lambda k: rollout.expert_episodes(env, policy, k, num_episodes))(key)
     return float(jnp.mean(succ[:, -1]))

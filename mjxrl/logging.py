@@ -50,7 +50,8 @@ class RunLogger:
 
     def log(self, rows: list[dict[str, Any]]) -> None:
         """Record one chunk's rows (one per seed)."""
-        self.rows.extend(rows)
+        # arrays (e.g. every sampled loss of a chunk) stay in memory, not in the CSV
+        self.rows.extend({k: v for k, v in r.items() if isinstance(v, (int, float, str))} for r in rows)
         self._rewrite()
         if self._tb is not None:
             for r in rows:
@@ -63,7 +64,7 @@ class RunLogger:
 
     def rewrite_last(self, rows: list[dict[str, Any]]) -> None:
         """Replace the last ``len(rows)`` rows (e.g. after attaching a final evaluation)."""
-        self.rows[-len(rows) :] = rows
+        self.rows[-len(rows) :] = [{k: v for k, v in r.items() if isinstance(v, (int, float, str))} for r in rows]
         self._rewrite()
         if self._tb is not None:
             for r in rows:

@@ -95,7 +95,9 @@ def _combine(chunk_metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
     total = eps.sum() if eps is not None else None
     out = {}
     for k, v in chunk_metrics.items():
-        if k in ("episodes", "nan_resets"):
+        if v.ndim > 1:  # a per-iteration array (e.g. every sampled loss): kept whole, [K, ...]
+            out[k] = v
+        elif k in ("episodes", "nan_resets"):
             out[k] = v.sum()
         elif eps is not None and (k.startswith("episode_") or k.startswith("final_")):
             out[k] = jnp.where(total > 0, jnp.nansum(v * eps) / jnp.maximum(total, 1), jnp.nan)
@@ -200,9 +202,10 @@ class TrainResult:
 
 def _per_seed(metrics: dict[str, Any], num_seeds: int) -> list[dict[str, float]]:
     host = jax.device_get(metrics)
+    value = lambda v: float(v) if np.ndim(v) == 0 else np.asarray(v)  # noqa: E731
     if num_seeds == 1:
-        return [{k: float(v) for k, v in host.items()}]
-    return [{k: float(v[i]) for k, v in host.items()} for i in range(num_seeds)]
+        return [{k: value(v) for k, v in host.items()}]
+    return [{k: value(v[i]) for k, v in host.items()} for i in range(num_seeds)]
 
 
 def _fmt_time(s: float) -> str:

@@ -1,10 +1,16 @@
-"""Adversarial active exploration (mjxrl.algos.active_exploration) and its pieces: the
-reward transform, the inverse model's LSTM state across episodes, the buffer, the
-follow-expert evaluation, per-method sample counts, and a quick learning comparison."""
+"""Adversarial active exploration (``--algo exploration``) and its pieces: the reward
+transform, the inverse model's LSTM state across episodes, the buffer, the follow-expert
+evaluation, per-method sample counts on the engine, exact resume after SIGKILL, and a
+quick learning comparison."""
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import jax
 import jax.numpy as jnp
@@ -12,8 +18,9 @@ import numpy as np
 import pytest
 
 import mjxrl
-from mjxrl import buffers, core, demos, evaluation
-from mjxrl.algos import active_exploration as ae
+from mjxrl import buffers, checkpoint, core, demos, loops, rollout
+from mjxrl import config as config_lib
+from mjxrl.algos import exploration as ae
 from mjxrl.algos import inverse_dynamics as idm
 
 SMALL_MODEL = idm.InverseDynamicsConfig(hidden=(32, 32, 32), lstm_size=32)
@@ -22,8 +29,7 @@ SMALL_MODEL = idm.InverseDynamicsConfig(hidden=(32, 32, 32), lstm_size=32)
 @pytest.fixture(scope="module")
 def reach():
     env = mjxrl.make("FetchReach", impl="native")
-    data, _ = demos.collect(env, "FetchReach", 60, filter_trivial=True, seed=0, batch=128, verbose=False)
-    train, held_out = demos.split(data, 0.5, seed=0)
+    train, held_out = demos.cached_split(env, "FetchReach", 30, 30, verbose=False)  # what the program loads
     return env, train, held_out
 
 
@@ -89,35 +95,40 @@ def test_evaluation_with_the_experts_actions_reaches_expert_success(reach):
         t, acts = carry
         return (t + 1, acts), acts[t]
 
-    out = jax.jit(lambda: evaluation.follow_expert(env, oracle, carry0, starts, expert_states, batched_carry=True))()
+    out = jax.jit(lambda: rollout.follow_expert(env, oracle, carry0, starts, expert_states, batched_carry=True))()
     assert float(out["success"].mean()) == pytest.approx(float(held_out.success.mean())) == 1.0
     np.testing.assert_array_equal(np.asarray(out["states"]), held_out.obs["observation"])
     # a controller that does nothing fails the non-trivial episodes
-    idle = jax.jit(lambda: evaluation.success_rate(env, lambda c, x, g: (c, jnp.zeros(4)), 0, starts, expert_states))()
-    assert float(idle) < 0.2
+    idle = jax.jit(lambda: rollout.follow_expert(env, lambda c, x, g: (c, jnp.zeros(4)), 0, starts, expert_states))()
+    assert float(idle["success"].mean()) < 0.2
 
 
-def _tiny(method: str, **kw) -> ae.ExplorationConfig:
-    return ae.ExplorationConfig(
-        method=method, num_envs=4, total_samples=400, eval_every=200, model_batches_per_episode=2, model=SMALL_MODEL,
-        agent=dataclasses.replace(ae.default_ppo(), num_minibatches=4, num_updates_per_batch=1), **kw)
+def _tiny(method: str, num_envs: int = 4, **train) -> loops.ExperimentConfig:
+    cfg = ae.ExplorationConfig(method=method, model_batches_per_episode=2, model=SMALL_MODEL, train_demos=30,
+                               eval_demos=30, record_losses=True,
+                               agent=dataclasses.replace(ae.default_agent(), num_updates_per_batch=1))
+    base = {"env_id": "FetchReach", "algo": "exploration", "num_envs": num_envs, "total_steps": 400,
+            "iterations_per_chunk": 2, "eval_at_end": False, "impl": "native"}
+    return loops.make_config({**base, **train}, config_lib.to_dict(cfg))
 
 
 @pytest.mark.parametrize("method", ae.METHODS)
 def test_each_method_collects_the_configured_samples(reach, method):
     env, train, held_out = reach
-    cfg = _tiny(method)
-    problem = ae.make_problem(env, "FetchReach", cfg, train, held_out)
-    st = ae.init(problem, jax.random.PRNGKey(0))
-    st, metrics = jax.jit(ae.chunk_fn(problem))(st)
-    rounds = cfg.rounds_per_eval
-    assert int(st.samples) == rounds * cfg.num_envs * cfg.horizon == 200
-    assert int(st.buffer.size) == rounds * cfg.num_envs
-    assert int(st.model.updates) == rounds * cfg.model_batches_per_episode * cfg.num_envs
-    assert metrics["batch_losses"].shape == (rounds, cfg.model_batches_per_episode * cfg.num_envs, cfg.model.batch_size)
-    assert 0.0 <= float(metrics["success"]) <= 1.0
-    acts = np.asarray(st.buffer.actions[: int(st.buffer.size)])
-    assert acts.shape[-1] == 3 == problem.model_action_size  # Reach's blocked gripper command is not modelled
+    config = _tiny(method)
+    setup = loops.build(config)
+    state = loops.init_states(setup)
+    state, metrics = loops.compile_chunk(setup, 1, state)(state)
+    rounds, episodes = setup.iterations_per_chunk, 4
+    assert setup.steps_per_iteration == episodes * 50 and rounds == 2
+    model = state.learner.model
+    assert int(model.buffer.size) == rounds * episodes
+    assert int(model.model.updates) == rounds * 2 * episodes
+    assert metrics["batch_losses"].shape == (rounds, 2 * episodes, SMALL_MODEL.batch_size)
+    success = loops.evaluate(setup, state.learner, jax.random.PRNGKey(0))["success"]
+    assert success.shape == (30,) and 0.0 <= float(success.mean()) <= 1.0
+    acts = np.asarray(model.buffer.actions[: int(model.buffer.size)])
+    assert acts.shape[-1] == 3  # Reach's blocked gripper command is not modelled
     assert np.abs(acts).max() <= 1.0
     if method == "demo":  # the buffer holds demonstration episodes, not collected ones
         stored = {np.asarray(a, np.float32).tobytes() for a in acts}
@@ -125,36 +136,79 @@ def test_each_method_collects_the_configured_samples(reach, method):
     if method == "random":
         assert abs(acts.mean()) < 0.05 and abs(acts.std() - 1 / np.sqrt(3)) < 0.03
     if method == "noise":
-        assert float(metrics["noise_sigma"][-1]) != pytest.approx(cfg.noise_init)  # sigma adapts
+        assert float(metrics["noise_sigma"]) != pytest.approx(0.1)  # sigma adapts
+    if method in ("adversarial", "curiosity"):
+        assert np.isfinite(float(metrics["relabelled_reward_mean"])) and "policy_loss" in metrics
 
 
-def test_bad_config_is_a_clear_error(reach):
-    env, train, held_out = reach
-    with pytest.raises(ValueError, match="valid: ours, random, demo, curiosity, noise"):
-        ae.make_problem(env, "FetchReach", _tiny("adversarial"), train, held_out)
-    with pytest.raises(ValueError, match="one round"):
-        ae.make_problem(env, "FetchReach", dataclasses.replace(_tiny("ours"), num_envs=5), train, held_out)
+def test_bad_config_is_a_clear_error():
+    with pytest.raises(ValueError, match="valid: adversarial, random, demo, curiosity, noise"):
+        _tiny("bogus")
+    with pytest.raises(ValueError, match="multiple of exploration.agent.batch_size"):
+        loops.build(loops.make_config({"env_id": "FetchReach", "algo": "exploration", "num_envs": 5, "impl": "native"},
+                                      {"agent": {"batch_size": 2}, "train_demos": 30, "eval_demos": 30}))
+    with pytest.raises(ValueError, match="goal-task observations"):
+        loops.build(loops.make_config({"env_id": "PointMassEasy", "algo": "exploration", "impl": "native"}))
 
 
 def test_quick_run_demo_beats_random_and_ours_learns(reach):
     """The paper's claims at CI size on FetchReach (2 seeds, 10 envs x 50 steps per round,
-    4K samples, 64-unit model, 30 held-out episodes). Demo > random holds by a wide
-    margin (measured: mean success over the two evaluations 0.21 vs 0.04; ours 0.14). Ours > random
-    does *not* reproduce reliably at this size: quick fig2 runs measured ours 0.45 vs
-    random 0.35 final (6K samples, 3 seeds, overlapping 95% intervals), and a 64-unit run
-    of this test had random ahead (0.26 vs 0.17), so the test asserts only that ours
-    learns; the comparison is reported, not asserted."""
-    env, train, held_out = reach
-    cfg = ae.ExplorationConfig(
-        num_envs=10, total_samples=4000, eval_every=2000, model_batches_per_episode=3,
-        model=idm.InverseDynamicsConfig(hidden=(32, 32, 32), lstm_size=32),
-        agent=dataclasses.replace(ae.default_ppo(), num_minibatches=10, num_updates_per_batch=4))
+    4K samples, 32-unit model, 30 held-out episodes). Demo > random holds by a wide
+    margin. Ours > random does *not* reproduce reliably at this size (quick fig2 runs:
+    overlapping 95% intervals), so the test asserts only that ours learns; the
+    comparison is reported, not asserted."""
     curves = {}
     for method in ("ours", "random", "demo"):
-        problem = ae.make_problem(env, "FetchReach", dataclasses.replace(cfg, method=method), train, held_out)
-        curves[method] = np.asarray(ae.train(problem, 2, verbose=False).success)
+        cfg = ae.ExplorationConfig(method=method, model_batches_per_episode=3, train_demos=30, eval_demos=30,
+                                   model=idm.InverseDynamicsConfig(hidden=(32, 32, 32), lstm_size=32),
+                                   agent=dataclasses.replace(ae.default_agent(), num_updates_per_batch=4))
+        config = loops.make_config({"env_id": "FetchReach", "algo": "exploration", "num_envs": 10, "num_seeds": 2,
+                                    "total_steps": 4000, "iterations_per_chunk": 4, "eval_every_chunks": 1,
+                                    "eval_at_start": True, "impl": "native"}, config_lib.to_dict(cfg))
+        rows = loops.train(config, verbose=False).metrics
+        curves[method] = np.array([[r["eval_success"] for r in rows if r["seed"] == s] for s in (0, 1)])
     auc = {m: float(c[:, 1:].mean()) for m, c in curves.items()}
     msg = "mean success over the evaluations: " + ", ".join(f"{m} {v:.3f}" for m, v in auc.items())
     print("\n" + msg)
+    assert all(c.shape == (2, 3) for c in curves.values()), curves
     assert auc["demo"] > auc["random"] + 0.1, msg
     assert curves["ours"][:, -1].mean() > curves["ours"][:, 0].mean() + 0.1, msg  # ours learns
+
+
+def _leaves(state):
+    return [np.asarray(x) for x in jax.tree.leaves(state)]
+
+
+def test_killed_run_resumes_bit_identical(reach, tmp_path):
+    """``mjxrl train --algo exploration`` killed with SIGKILL after its first checkpoint,
+    then resumed, ends with exactly the state and metrics of an uninterrupted run."""
+    sets = ["exploration.model_batches_per_episode=2", "exploration.model.hidden=32,32,32",
+            "exploration.model.lstm_size=32", "exploration.train_demos=30", "exploration.eval_demos=30",
+            "exploration.agent.num_updates_per_batch=1", "train.iterations_per_chunk=1", "train.eval_every_chunks=1"]
+    args = ["FetchReach", "--algo", "exploration", "--num-envs", "4", "--total-steps", "2000", "--impl", "native"]
+    cli = [sys.executable, "-c", "import sys; from mjxrl.cli import main; sys.exit(main(sys.argv[1:]))", "train", *args]
+    for kv in sets:
+        cli += ["--set", kv]
+    straight = subprocess.run(cli + ["--out", str(tmp_path / "a"), "--quiet"], capture_output=True, text=True)
+    assert straight.returncode == 0, straight.stderr[-2000:]
+    proc = subprocess.Popen(cli + ["--out", str(tmp_path / "b"), "--quiet"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while checkpoint.latest_step(tmp_path / "b" / "checkpoints") is None and proc.poll() is None:
+        assert time.time() < deadline, "no checkpoint within 300 s"
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = checkpoint.latest_step(tmp_path / "b" / "checkpoints")
+    assert killed_at is not None and killed_at < 10, "the run was killed before it finished"
+    resumed = subprocess.run(cli[:3] + ["train", "--resume", str(tmp_path / "b"), "--quiet"], capture_output=True,
+                             text=True)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    setup_a, state_a = loops.load_run(tmp_path / "a")
+    _, state_b = loops.load_run(tmp_path / "b")
+    for x, y in zip(_leaves(state_a), _leaves(state_b)):
+        np.testing.assert_array_equal(x, y)
+    rows_a = (tmp_path / "a" / "metrics.csv").read_text().splitlines()
+    rows_b = (tmp_path / "b" / "metrics.csv").read_text().splitlines()
+    strip = lambda rows: [",".join(c for i, c in enumerate(r.split(",")) if i not in (3, 4)) for r in rows]  # noqa: E731
+    assert strip(rows_a) == strip(rows_b)  # the same rows but for wall_s / steps_per_s

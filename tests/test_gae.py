@@ -4,6 +4,7 @@ import jax.flatten_util  # noqa: F401
 import jax.numpy as jnp
 import numpy as np
 
+from mjxrl import rollout
 from mjxrl.algos import ppo
 
 
@@ -40,10 +41,11 @@ def _random_batch(key, seqs=8, steps=6, obs_dim=3, action_size=2):
     states = jax.random.normal(k[0], (seqs, steps + 1, obs_dim))
     ends = jax.random.normal(k[5], (seqs, steps, obs_dim))
     final = jnp.where(done[..., None], ends, states[:, 1:])
-    return ppo.Transition(
+    raw = jax.random.normal(k[1], (seqs, steps, action_size))
+    return rollout.Transition(
         obs={"state": states[:, :-1]},
-        raw_action=jax.random.normal(k[1], (seqs, steps, action_size)),
-        log_prob=-jnp.ones((seqs, steps)),
+        action=jnp.tanh(raw),
+        extras=ppo.ActOutput(raw_action=raw, log_prob=-jnp.ones((seqs, steps))),
         reward=jax.random.normal(k[2], (seqs, steps)),
         terminated=done & (jax.random.uniform(k[4], (seqs, steps)) < 0.5),
         truncated=done,
@@ -65,8 +67,9 @@ def test_minibatch_advantages_equal_batch_ones_on_the_first_step():
     for epochs in (1, 3):
         for timing in ("batch", "minibatch"):
             cfg = ppo.PPOConfig(**base | {"num_updates_per_batch": epochs, "advantages": timing})
-            state = ppo.init(jax.random.key(0), {"state": (3,)}, 2, cfg)
-            new, _ = ppo.update(state, batch, cfg, 2)
+            learner = ppo.make(cfg, {"state": (3,)}, 2)
+            state = learner.init(jax.random.key(0))
+            new, _ = learner.update(state, batch, jax.random.key(5))
             results[epochs, timing] = jax.flatten_util.ravel_pytree(new.params)[0]
     np.testing.assert_allclose(results[1, "minibatch"], results[1, "batch"], rtol=1e-5, atol=1e-6)
     assert not np.allclose(results[3, "minibatch"], results[3, "batch"], atol=1e-6)
@@ -83,15 +86,16 @@ def test_bfloat16_compute_keeps_float32_state_and_tracks_the_float32_update():
     moved = {}
     for dtype in ("float32", "bfloat16"):
         cfg = ppo.PPOConfig(**base | {"compute_dtype": dtype})
-        state = ppo.init(jax.random.key(0), {"state": (3,)}, 2, cfg)
-        new, metrics = ppo.update(state, batch, cfg, 2)
-        program = str(jax.make_jaxpr(lambda s, b: ppo.update(s, b, cfg, 2))(state, batch))
+        learner = ppo.make(cfg, {"state": (3,)}, 2)
+        state = learner.init(jax.random.key(0))
+        new, metrics = learner.update(state, batch, jax.random.key(5))
+        program = str(jax.make_jaxpr(lambda s, b: learner.update(s, b, jax.random.key(5)))(state, batch))
         assert ("bf16" in program) == (dtype == "bfloat16")
         flat = jax.flatten_util.ravel_pytree(new.params)[0]
         assert flat.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(flat)))
         assert all(np.isfinite(float(v)) for v in metrics.values())
         moved[dtype] = flat - jax.flatten_util.ravel_pytree(state.params)[0]
-        action, _, _ = ppo.act(new, {"state": batch.obs["state"][:, 0]}, jax.random.key(3), cfg, 2)
+        action, _, _ = learner.act(new, {"state": batch.obs["state"][:, 0]}, None, jax.random.key(3))
         assert action.dtype == jnp.float32
     step = float(jnp.linalg.norm(moved["float32"]))
     assert step > 0

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from mjxrl import checkpoint, loops
+from mjxrl import config as config_lib
 
 from conftest import SMALL_ENV, SMALL_PPO, SMALL_TRAIN
 
@@ -35,7 +36,7 @@ def test_resume_is_exact(tmp_path):
     resumed = loops.train(cfg, out_dir=tmp_path / "b", resume=True, verbose=False)
     for x, y in zip(_params(straight.state), _params(resumed.state)):
         np.testing.assert_array_equal(x, y)
-    np.testing.assert_array_equal(straight.state.env_state.obs["state"], resumed.state.env_state.obs["state"])
+    np.testing.assert_array_equal(straight.state.source[0].obs["state"], resumed.state.source[0].obs["state"])
     rows = (tmp_path / "b" / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 4, "metrics.csv holds each chunk once after resume"
 
@@ -88,8 +89,8 @@ def test_sigkill_then_resume(tmp_path):
     assert killed_at is not None and killed_at >= 6, "the run checkpointed before the kill"
     cfg = loops.ExperimentConfig.from_json(json.loads((out / "config.json").read_text()))
     per_iter = loops.build(cfg).steps_per_iteration
-    train_cfg = {**loops.config_lib.to_dict(cfg.train), "total_steps": (killed_at + 2) * per_iter}
-    cfg = loops.make_config(train_cfg, loops.config_lib.to_dict(cfg.ppo), cfg.env)
+    train_cfg = {**config_lib.to_dict(cfg.train), "total_steps": (killed_at + 2) * per_iter}
+    cfg = loops.make_config(train_cfg, config_lib.to_dict(cfg.learner), cfg.env)
     resumed = loops.train(cfg, out_dir=out, resume=True, verbose=False)
     assert int(resumed.state.iteration) == killed_at + 2
     assert resumed.metrics[0]["iteration"] == killed_at + 2

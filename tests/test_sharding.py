@@ -81,7 +81,7 @@ def _multi_device_checks(impl: str, out: pathlib.Path) -> None:
     setup4 = loops.build(cfg(devices=DEVICES, num_seeds=2))
     four0 = loops.place(setup4, jax.tree.map(lambda x: np.stack([x, x]), start))
     four1, m_four1 = loops.compile_chunk(setup4, 2, four0)(four0)
-    sharding = four1.env_state.obs["state"].sharding
+    sharding = four1.source[0].obs["state"].sharding
     res["env_spec"] = list(sharding.spec)
     res["env_devices"] = len(sharding.device_set)
     res["params_replicated"] = all(x.sharding.is_fully_replicated for x in jax.tree.leaves(four1.learner))
@@ -89,7 +89,7 @@ def _multi_device_checks(impl: str, out: pathlib.Path) -> None:
     checkpoint.save(out / "ckpt", 1, four1, {"iteration": 1})
     restored, _ = checkpoint.restore(out / "ckpt", host(four1))
     on_one = loops.place(setup1, seed_axis(restored, 0))
-    res["restored_devices"] = len(on_one.env_state.obs["state"].sharding.device_set)
+    res["restored_devices"] = len(on_one.source[0].obs["state"].sharding.device_set)
     on_one2, m_on_one2 = chunk1(on_one)
     res["metrics"] = jax.tree.map(float, {"one1": m_one1, "one2": m_one2, "on_one2": m_on_one2,
                                           "four1_seed0": seed_axis(m_four1, 0), "four1_seed1": seed_axis(m_four1, 1)})

@@ -25,7 +25,8 @@ import optax
 from brax.training.acme import running_statistics
 from flax import struct
 
-from mjxrl import buffers
+from mjxrl import buffers, optim
+from mjxrl import learner as learner_lib
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,6 +40,9 @@ class InverseDynamicsConfig:
     batch_size: int = 64
     max_grad_norm: float = 0.0  # 0: no clipping (the paper mentions none)
     normalize_states: bool = True
+    # time steps of the LSTM scan per loop iteration: the same math, fewer (fused) loop
+    # iterations, which is what a latency-bound 50-step recurrence costs on an accelerator
+    scan_unroll: int = 1
 
     def validate(self) -> None:
         """Raise ``ValueError`` on values that cannot work."""
@@ -46,6 +50,8 @@ class InverseDynamicsConfig:
             raise ValueError("inverse dynamics: batch_size, lstm_size >= 1 and at least one hidden layer")
         if self.beta <= 0 or self.learning_rate <= 0:
             raise ValueError("inverse dynamics: beta and learning_rate must be > 0")
+        if self.scan_unroll < 1:
+            raise ValueError(f"inverse dynamics: scan_unroll must be >= 1, got {self.scan_unroll}")
 
 
 class LSTMCell(nn.Module):
@@ -149,7 +155,7 @@ def episode_losses(state: InverseDynamicsState, config: InverseDynamicsConfig, s
         carry, pred = predict(state, config, action_size, carry, x[0], x[1], params)
         return carry, pred
 
-    _, preds = jax.lax.scan(step, carry0, xs)
+    _, preds = jax.lax.scan(step, carry0, xs, unroll=config.scan_unroll)
     return loss_fn(config, actions, jnp.moveaxis(preds, 0, -2))
 
 
@@ -164,19 +170,20 @@ def update(state: InverseDynamicsState, config: InverseDynamicsConfig, buffer: b
     """``batches`` Adam steps on uniform minibatches of ``config.batch_size`` transitions
     from ``buffer``. Metrics: mean loss and every sampled transition's loss (before each
     step; for the loss-density plots)."""
-    optimizer = _optimizer(config)
-    grad_fn = jax.grad(_batch_loss, has_aux=True)
 
-    def one(carry, k):
-        params, opt_state = carry
+    def loss(params, minibatch):
+        mean, picked = _batch_loss(params, state, config, *minibatch)
+        return mean, {"picked": picked}
+
+    def sample(k):
         ep, t = buffers.sample_transitions(buffer, k, config.batch_size)
-        grads, picked = grad_fn(params, state, config, buffer.states[ep], buffer.actions[ep], t)
-        upd, opt_state = optimizer.update(grads, opt_state, params)
-        return (optax.apply_updates(params, upd), opt_state), picked
+        return buffer.states[ep], buffer.actions[ep], t
 
-    (params, opt_state), picked = jax.lax.scan(one, (state.params, state.opt_state), jax.random.split(key, batches))
+    with jax.default_matmul_precision("highest"):
+        params, opt_state, metrics = optim.sampled(_optimizer(config), loss, state.params, state.opt_state, sample,
+                                                   key, batches)
     new = state.replace(params=params, opt_state=opt_state, updates=state.updates + batches)
-    return new, {"model_loss": jnp.mean(picked), "batch_losses": picked}
+    return new, {"model_loss": jnp.mean(metrics["picked"]), "batch_losses": metrics["picked"]}
 
 
 def observe(state: InverseDynamicsState, config: InverseDynamicsConfig, states: jax.Array) -> InverseDynamicsState:
@@ -184,3 +191,42 @@ def observe(state: InverseDynamicsState, config: InverseDynamicsConfig, states: 
     if not config.normalize_states:
         return state
     return state.replace(normalizer=running_statistics.update(state.normalizer, states.reshape(-1, states.shape[-1])))
+
+
+@struct.dataclass
+class ModelLearnerState:
+    """The inverse model and its episode buffer Z_I."""
+
+    model: InverseDynamicsState
+    buffer: buffers.EpisodeBuffer
+
+
+def episodes_of(batch: Any, state_key: str) -> jax.Array:
+    """States (E, T + 1, dx) of a batch of whole episodes (one episode per sequence)."""
+    return jnp.concatenate([batch.obs[state_key], batch.final_obs[state_key][:, -1:]], axis=1)
+
+
+def make(config: InverseDynamicsConfig, state_size: int, action_size: int, *, capacity: int, horizon: int,
+         batches_per_episode: int, state_key: str = "observation", record_losses: bool = False) -> learner_lib.Learner:
+    """The inverse model as a learner on batches of whole episodes (``[E, T]`` transitions of
+    one episode each): every update stores the episodes in its buffer (``capacity``
+    episodes), folds their states into the normaliser and takes ``batches_per_episode``
+    Adam steps per episode. It predicts the first ``action_size`` action dims. Metrics:
+    ``model_loss``; with ``record_losses`` also ``batch_losses`` (every sampled loss)."""
+    config.validate()
+
+    def init_learner(key):
+        return ModelLearnerState(init(key, state_size, action_size, config),
+                                 buffers.episode_buffer(capacity, horizon, state_size, action_size))
+
+    def update_learner(state: ModelLearnerState, batch: Any, key: jax.Array):
+        states = episodes_of(batch, state_key)
+        actions = batch.action[..., :action_size]
+        buffer = buffers.insert(state.buffer, states, actions)
+        model = observe(state.model, config, states)
+        model, metrics = update(model, config, buffer, key, batches_per_episode * states.shape[0])
+        if not record_losses:
+            metrics.pop("batch_losses")
+        return ModelLearnerState(model, buffer), metrics
+
+    return learner_lib.Learner(init=init_learner, update=update_learner)

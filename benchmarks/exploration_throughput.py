@@ -1,0 +1,123 @@
+"""Where an adversarial-exploration round goes, and samples/s of the whole program.
+
+On FetchReach at the quick budget (3 seeds vmapped, 10 envs x 50 steps per round, 64-unit
+model, 5 model batches per episode), times each piece of a round jitted on its own: the
+on-policy collect (native or MJX physics + PPO acting), the agent's PPO update, the
+inverse model's update (its batches of 50-step LSTM scans), the follow-expert
+evaluation, and the whole engine chunk (4 rounds). Each ``--variants`` entry is a set of
+``exploration.*`` overrides timed side by side in the same process (the first is the
+reference), e.g. the LSTM scan unroll::
+
+    python -m benchmarks.exploration_throughput --out benchmarks/results/cpu_exploration_throughput.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+from benchmarks.train_throughput import device_name, versions
+from mjxrl import config as config_lib
+from mjxrl import loops
+from mjxrl.algos import exploration as ae
+from mjxrl.algos import inverse_dynamics as idm
+
+QUICK = ae.ExplorationConfig(model_batches_per_episode=5, train_demos=200, eval_demos=50,
+                             model=idm.InverseDynamicsConfig(hidden=(64, 64, 64), lstm_size=64))
+
+
+def _time(fn, *args, repeats: int) -> float:
+    jax.block_until_ready(fn(*args))  # compile + warm
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def profile(env_id: str, overrides: dict, seeds: int, num_envs: int, repeats: int, impl: str) -> dict:
+    """Median seconds of each piece of one round (all seeds), and samples/s of a 4-round chunk."""
+    cfg = config_lib.replace(QUICK, overrides, what="exploration")
+    config = loops.make_config({"env_id": env_id, "algo": "exploration", "num_envs": num_envs, "num_seeds": seeds,
+                                "total_steps": 4 * num_envs * 50, "iterations_per_chunk": 4, "impl": impl},
+                               config_lib.to_dict(cfg))
+    setup = loops.build(config)
+    state = loops.init_states(setup)
+    learner = setup.program.learner
+    seeds_map = lambda f: jax.jit(jax.vmap(f))  # noqa: E731
+    collect = jax.jit(jax.vmap(lambda ts: loops.collect(setup, ts, (loops.SEED_AXIS,))[0], axis_name=loops.SEED_AXIS))
+    batch = jax.block_until_ready(collect(state))
+    keys = jax.random.split(jax.random.PRNGKey(1), seeds)
+    model = learner_parts(setup)
+    out = {
+        "collect_s": _time(collect, state, repeats=repeats),
+        "update_s": _time(seeds_map(learner.update), state.learner, batch, keys, repeats=repeats),
+        "model_update_s": _time(seeds_map(model.update), state.learner.model, batch, keys, repeats=repeats),
+        "evaluate_s": _time(jax.jit(jax.vmap(lambda s: loops.evaluate(setup, s, jax.random.PRNGKey(0)))),
+                            state.learner, repeats=repeats),
+    }
+    chunk = loops.compile_chunk(setup, seeds, state)
+    t = time.perf_counter()
+    state, _ = chunk(loops.place(setup, state))
+    jax.block_until_ready(state)
+    out["chunk_compile_and_first_s"] = time.perf_counter() - t
+    out["chunk_s"] = _time(lambda s: chunk(loops.place(setup, s))[0], state, repeats=repeats)
+    out["samples_per_s"] = 4 * num_envs * 50 * seeds / out["chunk_s"]
+    out["agent_update_s"] = out["update_s"] - out["model_update_s"]
+    return out
+
+
+def learner_parts(setup):
+    """The inverse-model learner of the program (its ``with_model`` model part)."""
+    cfg = setup.config.learner
+    env = setup.env
+    spec = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
+    return idm.make(cfg.model, spec[ae.STATE_KEY].shape[-1], cfg.model_action_size(setup.config.train.env_id,
+                    env.action_size), capacity=4 * setup.config.train.num_envs, horizon=env.episode_length,
+                    batches_per_episode=cfg.model_batches_per_episode, state_key=ae.STATE_KEY)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env-id", default="FetchReach")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--num-envs", type=int, default=10)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--impl", default="auto")
+    p.add_argument("--variants", default="method=adversarial;method=adversarial,model.scan_unroll=5;"
+                   "method=adversarial,model.scan_unroll=10",
+                   help="';'-separated variants, each ','-separated exploration.* overrides; the first is the reference")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    rows = []
+    for variant in args.variants.split(";"):
+        overrides = dict(kv.split("=", 1) for kv in variant.split(",") if kv)
+        res = profile(args.env_id, overrides, args.seeds, args.num_envs, args.repeats, args.impl)
+        rows.append({"variant": variant, **res})
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    ref = rows[0]["samples_per_s"]
+    for r in rows:
+        r["samples_per_s_vs_reference"] = r["samples_per_s"] / ref
+    print(f"\n{'variant':<50} {'collect':>8} {'agent':>8} {'model':>8} {'eval':>8} {'chunk':>8} {'samples/s':>10} {'ratio':>6}")
+    for r in rows:
+        print(f"{r['variant']:<50} {r['collect_s']:8.3f} {r['agent_update_s']:8.3f} {r['model_update_s']:8.3f} "
+              f"{r['evaluate_s']:8.3f} {r['chunk_s']:8.3f} {r['samples_per_s']:10.0f} {r['samples_per_s_vs_reference']:6.2f}")
+    payload = {"device": device_name(), "versions": versions(), "env_id": args.env_id, "seeds": args.seeds,
+               "num_envs": args.num_envs, "command": " ".join(["python -m benchmarks.exploration_throughput"] + sys.argv[1:]),
+               "rows": rows}
+    if args.out:
+        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+        with open(args.out, "w") as f:
+            json.dump(payload, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
