@@ -57,6 +57,32 @@ def test_lstm_state_is_per_episode():
                                rtol=1e-5, atol=1e-6)
 
 
+def test_episode_losses_equal_the_network_stepped_along_the_episode():
+    """The batched-over-time loss is the flax network applied step by step (same parameters)."""
+    cfg = SMALL_MODEL
+    state = idm.init(jax.random.PRNGKey(0), 5, 2, cfg)
+    state = idm.observe(state, cfg, jax.random.normal(jax.random.PRNGKey(5), (40, 5)))
+    states = jax.random.normal(jax.random.PRNGKey(1), (3, 8, 5))
+    actions = jax.random.uniform(jax.random.PRNGKey(2), (3, 7, 2))
+    net = idm.InverseDynamicsNet(cfg.hidden, cfg.lstm_size, 2)
+    norm = lambda x: idm._normalise(state, cfg, x)  # noqa: E731, SLF001
+    carry, stepped = idm.initial_carry(cfg, (3,)), []
+    for t in range(7):
+        with jax.default_matmul_precision("highest"):
+            carry, pred = net.apply(state.params, carry, norm(states[:, t]), norm(states[:, t + 1]))
+        stepped.append(idm.loss_fn(cfg, actions[:, t], pred))
+    np.testing.assert_allclose(np.asarray(idm.episode_losses(state, cfg, states, actions)),
+                               np.stack(stepped, axis=1), rtol=1e-5, atol=1e-6)
+    carry, preds = idm.initial_carry(cfg, (3,)), []
+    for t in range(7):
+        carry, pred = idm.predict(state, cfg, 2, carry, states[:, t], states[:, t + 1])
+        preds.append(idm.loss_fn(cfg, actions[:, t], pred))
+    np.testing.assert_allclose(np.stack(preds, axis=1), np.stack(stepped, axis=1), rtol=1e-5, atol=1e-6)
+    unrolled = dataclasses.replace(cfg, scan_unroll=7)
+    np.testing.assert_allclose(np.asarray(idm.episode_losses(state, unrolled, states, actions)),
+                               np.stack(stepped, axis=1), rtol=1e-5, atol=1e-6)
+
+
 def test_buffer_ring_and_uniform_sampling():
     buf = buffers.episode_buffer(3, 4, 2, 1)
     for i in range(4):  # the fourth overwrites the first
@@ -142,7 +168,7 @@ def test_each_method_collects_the_configured_samples(reach, method):
 
 
 def test_bad_config_is_a_clear_error():
-    with pytest.raises(ValueError, match="valid: adversarial, random, demo, curiosity, noise"):
+    with pytest.raises(ValueError, match="bad value 'bogus' for exploration.method; valid: 'adversarial', 'ours'"):
         _tiny("bogus")
     with pytest.raises(ValueError, match="multiple of exploration.agent.batch_size"):
         loops.build(loops.make_config({"env_id": "FetchReach", "algo": "exploration", "num_envs": 5, "impl": "native"},

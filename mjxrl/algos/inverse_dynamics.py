@@ -70,7 +70,11 @@ class LSTMCell(nn.Module):
 
 
 class InverseDynamicsNet(nn.Module):
-    """FC(tanh) x 3 -> LSTM -> linear action head; one step, carry explicit."""
+    """FC(tanh) x 3 -> LSTM -> linear action head; one step, carry explicit.
+
+    It defines the parameters (``init``); :func:`predict` and :func:`episode_losses` apply
+    them as plain functions so that whole episodes can hoist everything but the recurrence
+    out of the time loop."""
 
     hidden: tuple[int, ...]
     lstm_size: int
@@ -131,11 +135,49 @@ def _normalise(state: InverseDynamicsState, config: InverseDynamicsConfig, x: ja
     return running_statistics.normalize(x, state.normalizer)
 
 
+_HIGHEST = jax.lax.Precision.HIGHEST  # the model's matmuls in float32 on every device
+
+
+def _dense(p, x):
+    return jnp.dot(x, p["kernel"], precision=_HIGHEST) + p["bias"]
+
+
+def _encode(params, config: InverseDynamicsConfig, x_t, x_next):
+    """The FC(tanh) stack on (x_t, x_next): no recurrence, so it runs for every step at once."""
+    z = jnp.concatenate([x_t, x_next], axis=-1)
+    for i in range(len(config.hidden)):
+        z = jnp.tanh(_dense(params[f"Dense_{i}"], z))
+    return z
+
+
+def _input_gates(params, z):
+    """The LSTM gates' input part (W_x z + b), also for every step at once."""
+    cell = params["LSTMCell_0"]["Dense_0"]
+    return jnp.dot(z, cell["kernel"][: z.shape[-1]], precision=_HIGHEST) + cell["bias"]
+
+
+def _cell(params, carry, input_gates):
+    """The recurrent part of :class:`LSTMCell` (W_h h): all that must run step after step."""
+    c, h = carry
+    w_h = params["LSTMCell_0"]["Dense_0"]["kernel"][-h.shape[-1] :]
+    gates = input_gates + jnp.dot(h, w_h, precision=_HIGHEST)
+    i, f, g, o = jnp.split(gates, 4, axis=-1)
+    c = jax.nn.sigmoid(f + 1.0) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+    h = jax.nn.sigmoid(o) * jnp.tanh(c)
+    return (c, h), h
+
+
+def _head(params, config: InverseDynamicsConfig, h):
+    return _dense(params[f"Dense_{len(config.hidden)}"], h)
+
+
 def predict(state: InverseDynamicsState, config: InverseDynamicsConfig, action_size: int, carry, x_t, x_next,
             params: Any = None):
     """One step: (next carry, predicted action) for states ``x_t`` -> ``x_next`` (any batch shape)."""
-    params = state.params if params is None else params
-    return _net(config, action_size).apply(params, carry, _normalise(state, config, x_t), _normalise(state, config, x_next))
+    p = (state.params if params is None else params)["params"]
+    z = _encode(p, config, _normalise(state, config, x_t), _normalise(state, config, x_next))
+    carry, h = _cell(p, carry, _input_gates(p, z))
+    return carry, _head(p, config, h)
 
 
 def loss_fn(config: InverseDynamicsConfig, action: jax.Array, predicted: jax.Array) -> jax.Array:
@@ -146,17 +188,18 @@ def loss_fn(config: InverseDynamicsConfig, action: jax.Array, predicted: jax.Arr
 def episode_losses(state: InverseDynamicsState, config: InverseDynamicsConfig, states: jax.Array, actions: jax.Array,
                    params: Any = None) -> jax.Array:
     """Per-step L_I along episodes: states (..., T + 1, dx), actions (..., T, da) -> (..., T),
-    the LSTM carried from each episode's start."""
-    action_size = actions.shape[-1]
+    the LSTM carried from each episode's start.
+
+    The same function as :func:`predict` stepped along each episode, arranged so that only
+    the LSTM's recurrent matmul runs inside the time loop: the FC stack, the gates' input
+    part and the action head run for all steps as one batched matmul each.
+    """
+    p = (state.params if params is None else params)["params"]
+    x = _normalise(state, config, states)
+    gates_in = _input_gates(p, _encode(p, config, x[..., :-1, :], x[..., 1:, :]))  # (..., T, 4L)
     carry0 = initial_carry(config, actions.shape[:-2])
-    xs = (jnp.moveaxis(states[..., :-1, :], -2, 0), jnp.moveaxis(states[..., 1:, :], -2, 0))
-
-    def step(carry, x):
-        carry, pred = predict(state, config, action_size, carry, x[0], x[1], params)
-        return carry, pred
-
-    _, preds = jax.lax.scan(step, carry0, xs, unroll=config.scan_unroll)
-    return loss_fn(config, actions, jnp.moveaxis(preds, 0, -2))
+    _, hs = jax.lax.scan(lambda c, g: _cell(p, c, g), carry0, jnp.moveaxis(gates_in, -2, 0), unroll=config.scan_unroll)
+    return loss_fn(config, actions, _head(p, config, jnp.moveaxis(hs, 0, -2)))
 
 
 def _batch_loss(params, state, config, states, actions, t):
@@ -179,9 +222,8 @@ def update(state: InverseDynamicsState, config: InverseDynamicsConfig, buffer: b
         ep, t = buffers.sample_transitions(buffer, k, config.batch_size)
         return buffer.states[ep], buffer.actions[ep], t
 
-    with jax.default_matmul_precision("highest"):
-        params, opt_state, metrics = optim.sampled(_optimizer(config), loss, state.params, state.opt_state, sample,
-                                                   key, batches)
+    params, opt_state, metrics = optim.sampled(_optimizer(config), loss, state.params, state.opt_state, sample, key,
+                                               batches)
     new = state.replace(params=params, opt_state=opt_state, updates=state.updates + batches)
     return new, {"model_loss": jnp.mean(metrics["picked"]), "batch_losses": metrics["picked"]}
 
