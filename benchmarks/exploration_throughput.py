@@ -6,7 +6,9 @@ on-policy collect (native or MJX physics + PPO acting), the agent's PPO update, 
 inverse model's update (its batches of 50-step LSTM scans), the follow-expert
 evaluation, and the whole engine chunk (4 rounds). Each ``--variants`` entry is a set of
 ``exploration.*`` overrides timed side by side in the same process (the first is the
-reference), e.g. the LSTM scan unroll::
+reference); the variant ``stepped`` is the reference formulation of the inverse model's
+loss: the whole flax network stepped inside the time loop (``episode_losses`` before the
+FC stack, gate inputs and head were batched over time)::
 
     python -m benchmarks.exploration_throughput --out benchmarks/results/cpu_exploration_throughput.json
 """
@@ -27,6 +29,23 @@ from mjxrl import config as config_lib
 from mjxrl import loops
 from mjxrl.algos import exploration as ae
 from mjxrl.algos import inverse_dynamics as idm
+
+def stepped_episode_losses(state, config, states, actions, params=None):
+    """``idm.episode_losses`` as the flax network stepped along the episode (the reference)."""
+    import jax.numpy as jnp
+
+    net = idm.InverseDynamicsNet(tuple(config.hidden), config.lstm_size, actions.shape[-1])
+    params = state.params if params is None else params
+    norm = lambda x: idm._normalise(state, config, x)  # noqa: E731, SLF001
+    xs = (jnp.moveaxis(norm(states[..., :-1, :]), -2, 0), jnp.moveaxis(norm(states[..., 1:, :]), -2, 0))
+
+    def step(carry, x):
+        with jax.default_matmul_precision("highest"):
+            return net.apply(params, carry, x[0], x[1])
+
+    _, preds = jax.lax.scan(step, idm.initial_carry(config, actions.shape[:-2]), xs)
+    return idm.loss_fn(config, actions, jnp.moveaxis(preds, 0, -2))
+
 
 QUICK = ae.ExplorationConfig(model_batches_per_episode=5, train_demos=200, eval_demos=50,
                              model=idm.InverseDynamicsConfig(hidden=(64, 64, 64), lstm_size=64))
@@ -91,14 +110,15 @@ def main(argv=None) -> int:
     p.add_argument("--num-envs", type=int, default=10)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--impl", default="auto")
-    p.add_argument("--variants", default="method=adversarial;method=adversarial,model.scan_unroll=5;"
-                   "method=adversarial,model.scan_unroll=10",
+    p.add_argument("--variants", default="stepped;method=adversarial;model.scan_unroll=5;model.scan_unroll=10",
                    help="';'-separated variants, each ','-separated exploration.* overrides; the first is the reference")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     rows = []
+    batched = idm.episode_losses
     for variant in args.variants.split(";"):
-        overrides = dict(kv.split("=", 1) for kv in variant.split(",") if kv)
+        overrides = dict(kv.split("=", 1) for kv in variant.split(",") if kv and kv != "stepped")
+        idm.episode_losses = stepped_episode_losses if "stepped" in variant.split(",") else batched
         res = profile(args.env_id, overrides, args.seeds, args.num_envs, args.repeats, args.impl)
         rows.append({"variant": variant, **res})
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)

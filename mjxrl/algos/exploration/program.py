@@ -56,8 +56,9 @@ def agent_config(config: ExplorationConfig, num_envs: int, horizon: int) -> ppo.
 
 
 def collector(config: ExplorationConfig, env_id: str, state_size: int, action_size: int, num_envs: int,
-              horizon: int, reward_fn) -> tuple[learner_lib.Learner, Any]:
-    """The method's collecting learner and the reward it is relabelled with (or ``None``)."""
+              horizon: int, reward_fn, constrain=lambda axis, size: None) -> tuple[learner_lib.Learner, Any]:
+    """The method's collecting learner and the reward it is relabelled with (or ``None``);
+    ``constrain`` is the engine's sharding hook (the agent's minibatches)."""
     method = config.collector
     if method == "random":
         return collectors.uniform(action_size), None
@@ -66,7 +67,8 @@ def collector(config: ExplorationConfig, env_id: str, state_size: int, action_si
     if method == "noise":
         inner, reward = collectors.parameter_noise(config, state_size, action_size), None
     else:
-        agent = ppo.make(agent_config(config, num_envs, horizon), {STATE_KEY: (state_size,)}, action_size)
+        agent_cfg = agent_config(config, num_envs, horizon)
+        agent = ppo.make(agent_cfg, {STATE_KEY: (state_size,)}, action_size, constrain(1, agent_cfg.batch_size))
         if method == "curiosity":
             inner = learner_lib.with_model(agent, collectors.icm(config, state_size, action_size),
                                            collectors.icm_reward(config, state_size, action_size))
@@ -91,7 +93,7 @@ def program(config: ExplorationConfig, env: core.Env, train: Any,
                      horizon=horizon, batches_per_episode=config.model_batches_per_episode, state_key=STATE_KEY,
                      record_losses=config.record_losses)
     policy, reward = collector(config, env_id, state_size, action_size, num_envs, horizon,
-                               adversarial_reward(config, model_actions))
+                               adversarial_reward(config, model_actions), constrain)
     learner = learner_lib.with_model(policy, model, reward)
     train_demos, eval_demos = demos_lib.cached_split(env, env_id, config.train_demos, config.eval_demos,
                                                      seed=config.demo_seed)
