@@ -16,6 +16,7 @@ FC stack, gate inputs and head were batched over time)::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -61,9 +62,13 @@ def _time(fn, *args, repeats: int) -> float:
     return float(np.median(times))
 
 
-def profile(env_id: str, overrides: dict, seeds: int, num_envs: int, repeats: int, impl: str) -> dict:
+PARTS = ("collect", "update", "model_update", "evaluate", "chunk")
+
+
+def profile(env_id: str, overrides: dict, seeds: int, num_envs: int, repeats: int, impl: str,
+            base: ae.ExplorationConfig = QUICK, parts: tuple[str, ...] = PARTS) -> dict:
     """Median seconds of each piece of one round (all seeds), and samples/s of a 4-round chunk."""
-    cfg = config_lib.replace(QUICK, overrides, what="exploration")
+    cfg = config_lib.replace(base, overrides, what="exploration")
     config = loops.make_config({"env_id": env_id, "algo": "exploration", "num_envs": num_envs, "num_seeds": seeds,
                                 "total_steps": 4 * num_envs * 50, "iterations_per_chunk": 4, "impl": impl},
                                config_lib.to_dict(cfg))
@@ -75,21 +80,24 @@ def profile(env_id: str, overrides: dict, seeds: int, num_envs: int, repeats: in
     batch = jax.block_until_ready(collect(state))
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
     model = learner_parts(setup)
-    out = {
-        "collect_s": _time(collect, state, repeats=repeats),
-        "update_s": _time(seeds_map(learner.update), state.learner, batch, keys, repeats=repeats),
-        "model_update_s": _time(seeds_map(model.update), state.learner.model, batch, keys, repeats=repeats),
-        "evaluate_s": _time(jax.jit(jax.vmap(lambda s: loops.evaluate(setup, s, jax.random.PRNGKey(0)))),
-                            state.learner, repeats=repeats),
+    timers = {
+        "collect": lambda: _time(collect, state, repeats=repeats),
+        "update": lambda: _time(seeds_map(learner.update), state.learner, batch, keys, repeats=repeats),
+        "model_update": lambda: _time(seeds_map(model.update), state.learner.model, batch, keys, repeats=repeats),
+        "evaluate": lambda: _time(jax.jit(jax.vmap(lambda s: loops.evaluate(setup, s, jax.random.PRNGKey(0)))),
+                                  state.learner, repeats=repeats),
     }
-    chunk = loops.compile_chunk(setup, seeds, state)
-    t = time.perf_counter()
-    state, _ = chunk(loops.place(setup, state))
-    jax.block_until_ready(state)
-    out["chunk_compile_and_first_s"] = time.perf_counter() - t
-    out["chunk_s"] = _time(lambda s: chunk(loops.place(setup, s))[0], state, repeats=repeats)
-    out["samples_per_s"] = 4 * num_envs * 50 * seeds / out["chunk_s"]
-    out["agent_update_s"] = out["update_s"] - out["model_update_s"]
+    out = {f"{name}_s": timers[name]() for name in parts if name in timers}
+    if "chunk" in parts:
+        chunk = loops.compile_chunk(setup, seeds, state)
+        t = time.perf_counter()
+        state, _ = chunk(loops.place(setup, state))
+        jax.block_until_ready(state)
+        out["chunk_compile_and_first_s"] = time.perf_counter() - t
+        out["chunk_s"] = _time(lambda s: chunk(loops.place(setup, s))[0], state, repeats=repeats)
+        out["samples_per_s"] = 4 * num_envs * 50 * seeds / out["chunk_s"]
+    if "update_s" in out and "model_update_s" in out:
+        out["agent_update_s"] = out["update_s"] - out["model_update_s"]
     return out
 
 
@@ -110,26 +118,45 @@ def main(argv=None) -> int:
     p.add_argument("--num-envs", type=int, default=10)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--impl", default="auto")
-    p.add_argument("--variants", default="stepped;method=adversarial;model.scan_unroll=5;model.scan_unroll=10",
+    p.add_argument("--variants", default="stepped;method=adversarial;model.sample=episodes;model.scan_unroll=5",
                    help="';'-separated variants, each ','-separated exploration.* overrides; the first is the reference")
+    p.add_argument("--paper", action="store_true",
+                   help="the paper's model and schedule (256-unit model, 25 batches per episode; demos: --demos)")
+    p.add_argument("--demos", type=int, default=0, help="train and held-out demonstrations each (0: 200 / 50)")
+    p.add_argument("--parts", default=",".join(PARTS), help=f"what to time, from {', '.join(PARTS)}")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    if args.seeds < 2:
+        p.error("--seeds must be >= 2 (the pieces are timed vmapped over a seed axis)")
+    base = ae.ExplorationConfig() if args.paper else QUICK
+    if args.demos:
+        base = dataclasses.replace(base, train_demos=args.demos, eval_demos=args.demos)
+    parts = tuple(x for x in args.parts.split(",") if x)
     rows = []
     batched = idm.episode_losses
     for variant in args.variants.split(";"):
         overrides = dict(kv.split("=", 1) for kv in variant.split(",") if kv and kv != "stepped")
         idm.episode_losses = stepped_episode_losses if "stepped" in variant.split(",") else batched
-        res = profile(args.env_id, overrides, args.seeds, args.num_envs, args.repeats, args.impl)
+        res = profile(args.env_id, overrides, args.seeds, args.num_envs, args.repeats, args.impl, base, parts)
         rows.append({"variant": variant, **res})
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-    ref = rows[0]["samples_per_s"]
+        _report(args, base, rows)  # after every variant, so a run cut short keeps what it measured
+    return 0
+
+
+def _report(args, base, rows) -> None:
+    for key in ("samples_per_s", "model_update_s"):
+        if key in rows[0]:
+            for r in rows:
+                r[f"{key}_vs_reference"] = r[key] / rows[0][key]
+    cols = ["collect_s", "agent_update_s", "model_update_s", "evaluate_s", "chunk_s", "samples_per_s",
+            "samples_per_s_vs_reference"]
+    labels = ["collect s", "agent upd s", "model upd s", "eval s", "chunk s", "samples/s", "vs reference"]
+    print(f"\n{'variant':<40}" + "".join(f"{c:>14}" for c in labels))
     for r in rows:
-        r["samples_per_s_vs_reference"] = r["samples_per_s"] / ref
-    print(f"\n{'variant':<50} {'collect':>8} {'agent':>8} {'model':>8} {'eval':>8} {'chunk':>8} {'samples/s':>10} {'ratio':>6}")
-    for r in rows:
-        print(f"{r['variant']:<50} {r['collect_s']:8.3f} {r['agent_update_s']:8.3f} {r['model_update_s']:8.3f} "
-              f"{r['evaluate_s']:8.3f} {r['chunk_s']:8.3f} {r['samples_per_s']:10.0f} {r['samples_per_s_vs_reference']:6.2f}")
+        print(f"{r['variant']:<40}" + "".join(f"{r[c]:14.3f}" if c in r else f"{'-':>14}" for c in cols))
     payload = {"device": device_name(), "versions": versions(), "env_id": args.env_id, "seeds": args.seeds,
+               "paper": args.paper, "config": config_lib.to_dict(base),
                "num_envs": args.num_envs, "command": " ".join(["python -m benchmarks.exploration_throughput"] + sys.argv[1:]),
                "rows": rows}
     if args.out:

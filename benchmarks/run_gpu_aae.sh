@@ -9,7 +9,8 @@ source benchmarks/device_env.sh
 task=${1:?task}; shift
 out=${OUT:-/tmp}
 start=$(date +%s)
-python3 -m experiments.adversarial_exploration fig2 --tasks "$task" --out "$out" "$@"
+# run folders (checkpoints: large at 20 seeds) stay on the machine; results come back from $OUT
+python3 -m experiments.adversarial_exploration fig2 --tasks "$task" --out "$out" --runs /tmp/aae_runs "$@"
 python3 - "$task" "$out" "$start" <<'PY'
 import json, sys, time, jax
 task, out, start = sys.argv[1], sys.argv[2], float(sys.argv[3])

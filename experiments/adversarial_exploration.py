@@ -1,5 +1,5 @@
 """Hong et al. (CoRL 2019), "Adversarial Active Exploration for Inverse Dynamics Model
-Learning", on mjxrl's Fetch and HandReach tasks (``mjxrl.algos.active_exploration``).
+Learning", on mjxrl's Fetch and HandReach tasks (``--algo exploration``, ``mjxrl.algos.exploration``).
 
 Experiments (one command each; JSON per task under ``experiments/results/<exp>/`` with
 per-seed curves, final means and 95% confidence intervals, a PNG, and a printed table):
@@ -12,7 +12,7 @@ per-seed curves, final means and 95% confidence intervals, a PNG, and a printed 
 
 Each variant is one ``loops.train`` run of ``--algo exploration`` (seeds vmapped in one
 jitted program) in its own run folder under ``<out>/<exp>/runs/<task>/<variant>``
-(config, metrics.csv, TensorBoard, checkpoints after every evaluation): ``--resume``
+(``--runs``; config, metrics.csv, TensorBoard, checkpoints after every evaluation): ``--resume``
 continues killed runs from their last checkpoint and skips finished ones. ``--quick`` (3 seeds, 6K
 samples, a 64-unit model, 50 evaluation episodes) runs on a CPU in minutes; the default
 is the paper's setting (20 seeds, 100K samples, 256-unit model, 25 model batches per
@@ -38,8 +38,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from mjxrl import checkpoint, loops
 from mjxrl import config as config_lib
-from mjxrl import loops
 from mjxrl.algos import exploration as ae
 from mjxrl.algos import inverse_dynamics as idm
 
@@ -111,7 +111,7 @@ def _slug(name: str) -> str:
 
 
 def run_methods(task: str, variants: dict[str, ae.ExplorationConfig], budget: Budget, quick: bool,
-                out: pathlib.Path, keep_losses: bool = False, resume: bool = False, devices: int = 0,
+                runs: pathlib.Path, keep_losses: bool = False, resume: bool = False, devices: int = 0,
                 on_result=None) -> dict[str, Any]:
     """Train every named variant on ``task`` (one engine run each); per-variant curves and
     summaries (``on_result(runs)`` after each variant, so a killed run keeps the finished ones)."""
@@ -119,8 +119,8 @@ def run_methods(task: str, variants: dict[str, ae.ExplorationConfig], budget: Bu
     for name, cfg in variants.items():
         cfg = dataclasses.replace(cfg, record_losses=keep_losses)
         config = run_config(task, cfg, budget, devices)
-        run_dir = out / "runs" / task / _slug(name)
-        again = resume and (run_dir / "checkpoints").exists()
+        run_dir = runs / task / _slug(name)
+        again = resume and checkpoint.latest_step(run_dir / "checkpoints") is not None
         print(f"{task} {name}: {'resuming' if again else 'training'} in {run_dir}", flush=True)
         t0 = time.perf_counter()
         res = loops.train(config, out_dir=run_dir, resume=again)
@@ -232,7 +232,8 @@ def variants_for(exp: str, cfg: ae.ExplorationConfig, methods: list[str]) -> dic
 
 
 def run_experiment(exp: str, task: str, budget: Budget, quick: bool, methods: list[str],
-                   out: pathlib.Path = RESULTS, resume: bool = False, devices: int = 0) -> pathlib.Path:
+                   out: pathlib.Path = RESULTS, resume: bool = False, devices: int = 0,
+                   runs: pathlib.Path | None = None) -> pathlib.Path:
     """Run one experiment on one task; write its JSON and PNG, print its table."""
     cfg = task_config(budget, task)
     variants = variants_for(exp, cfg, methods)
@@ -242,8 +243,8 @@ def run_experiment(exp: str, task: str, budget: Budget, quick: bool, methods: li
         done = {k: {f: v for f, v in r.items() if f != "batch_losses"} for k, r in runs.items()}
         _write(exp, task, {**_meta(exp, task, budget, quick), "complete": False, "runs": done}, out)
 
-    runs = run_methods(task, variants, budget, quick, out / exp, keep_losses=exp == "fig3", resume=resume,
-                       devices=devices, on_result=partial)
+    runs = run_methods(task, variants, budget, quick, runs or out / exp / "runs", keep_losses=exp == "fig3",
+                       resume=resume, devices=devices, on_result=partial)
     payload = {**_meta(exp, task, budget, quick), "complete": True, "wall_seconds": time.perf_counter() - t0}
     folder = out / exp
     folder.mkdir(parents=True, exist_ok=True)
@@ -273,6 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="CPU-sized budget")
     p.add_argument("--out", default=str(RESULTS), help="results folder (default experiments/results)")
     p.add_argument("--resume", action="store_true", help="continue killed variants from their checkpoints")
+    p.add_argument("--runs", default=None, help="folder of the variants' run folders (default <out>/<exp>/runs)")
     p.add_argument("--devices", type=int, default=0, help="devices the envs are sharded over (0: every device)")
     args = p.parse_args(argv)
     tasks = [t for t in args.tasks.split(",") if t]
@@ -287,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         budget = dataclasses.replace(budget, seeds=args.seeds)
     for task in tasks:
         run_experiment(args.experiment, task, budget, args.quick, methods, pathlib.Path(args.out), args.resume,
-                       args.devices)
+                       args.devices, pathlib.Path(args.runs) if args.runs else None)
     return 0
 
 

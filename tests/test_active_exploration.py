@@ -94,9 +94,11 @@ def test_buffer_ring_and_uniform_sampling():
     np.testing.assert_allclose(counts, 1 / 12, atol=0.01)
 
 
-def test_model_learns_a_linear_inverse():
-    """The update lowers L_I on a learnable problem: x_{t+1} = x_t + a_t."""
-    cfg = SMALL_MODEL
+@pytest.mark.parametrize("sample", ["transitions", "episodes"])
+def test_model_learns_a_linear_inverse(sample):
+    """The update lowers L_I on a learnable problem: x_{t+1} = x_t + a_t (minibatches of
+    uniform transitions, or of whole episodes)."""
+    cfg = dataclasses.replace(SMALL_MODEL, sample=sample)
     key = jax.random.PRNGKey(3)
     actions = jax.random.uniform(key, (64, 10, 2), minval=-1, maxval=1)
     states = jnp.concatenate([jnp.zeros((64, 1, 2)), jnp.cumsum(actions, axis=1)], axis=1)

@@ -16,7 +16,7 @@ exactly the history it would see when the model is used.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Literal
 
 import flax.linen as nn
 import jax
@@ -43,6 +43,11 @@ class InverseDynamicsConfig:
     # time steps of the LSTM scan per loop iteration: the same math, fewer (fused) loop
     # iterations, which is what a latency-bound 50-step recurrence costs on an accelerator
     scan_unroll: int = 1
+    # what a minibatch is: "transitions" (default): batch_size uniform transitions, each
+    # replayed through its episode's LSTM prefix; "episodes": batch_size // T whole episodes
+    # (at least one) with every step's loss: the same expected gradient (episodes have equal
+    # length), about T times less LSTM work per Adam step, but correlated transitions
+    sample: Literal["transitions", "episodes"] = "transitions"
 
     def validate(self) -> None:
         """Raise ``ValueError`` on values that cannot work."""
@@ -50,6 +55,8 @@ class InverseDynamicsConfig:
             raise ValueError("inverse dynamics: batch_size, lstm_size >= 1 and at least one hidden layer")
         if self.beta <= 0 or self.learning_rate <= 0:
             raise ValueError("inverse dynamics: beta and learning_rate must be > 0")
+        if self.sample not in ("transitions", "episodes"):
+            raise ValueError(f"inverse dynamics: sample must be 'transitions' or 'episodes', got {self.sample!r}")
         if self.scan_unroll < 1:
             raise ValueError(f"inverse dynamics: scan_unroll must be >= 1, got {self.scan_unroll}")
 
@@ -210,17 +217,29 @@ def _batch_loss(params, state, config, states, actions, t):
 
 def update(state: InverseDynamicsState, config: InverseDynamicsConfig, buffer: buffers.EpisodeBuffer, key: jax.Array,
            batches: int) -> tuple[InverseDynamicsState, dict[str, jax.Array]]:
-    """``batches`` Adam steps on uniform minibatches of ``config.batch_size`` transitions
-    from ``buffer``. Metrics: mean loss and every sampled transition's loss (before each
-    step; for the loss-density plots)."""
+    """``batches`` Adam steps on minibatches from ``buffer`` (``config.sample``: uniform
+    transitions, or whole episodes). Metrics: mean loss and every sampled transition's
+    loss (before each step; for the loss-density plots)."""
 
-    def loss(params, minibatch):
-        mean, picked = _batch_loss(params, state, config, *minibatch)
-        return mean, {"picked": picked}
+    if config.sample == "episodes":
+        episodes = max(1, config.batch_size // buffer.horizon)
 
-    def sample(k):
-        ep, t = buffers.sample_transitions(buffer, k, config.batch_size)
-        return buffer.states[ep], buffer.actions[ep], t
+        def loss(params, minibatch):
+            losses = episode_losses(state, config, *minibatch, params)
+            return jnp.mean(losses), {"picked": losses.reshape(-1)}
+
+        def sample(k):
+            ep = jax.random.randint(k, (episodes,), 0, jnp.maximum(buffer.size, 1))
+            return buffer.states[ep], buffer.actions[ep]
+    else:
+
+        def loss(params, minibatch):
+            mean, picked = _batch_loss(params, state, config, *minibatch)
+            return mean, {"picked": picked}
+
+        def sample(k):
+            ep, t = buffers.sample_transitions(buffer, k, config.batch_size)
+            return buffer.states[ep], buffer.actions[ep], t
 
     params, opt_state, metrics = optim.sampled(_optimizer(config), loss, state.params, state.opt_state, sample, key,
                                                batches)
