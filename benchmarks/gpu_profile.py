@@ -132,7 +132,6 @@ def profile_ppo(loop: str, num_envs: int, ppo_over: dict[str, Any], trace_dir: s
 
 def _profile_update(setup, state, trace_dir: str, extra: dict[str, Any]) -> dict[str, Any]:
     from mjxrl import loops
-    from mjxrl.algos import ppo
 
     batch = _block(jax.jit(lambda ts: loops.collect(setup, ts)[0])(state))
     t = time.perf_counter()
@@ -148,6 +147,7 @@ def _profile_update(setup, state, trace_dir: str, extra: dict[str, Any]) -> dict
     once()
     untraced = time.perf_counter() - t
     wall, summary = _traced(once, trace_dir)
+    pc = setup.config.learner
     minibatch_steps = pc.num_updates_per_batch * pc.num_minibatches
     return dict(summary, compile_s=compile_s, untraced_s=untraced, traced_wall_s=wall,
                 steps_per_s=setup.steps_per_iteration / untraced, minibatch_steps=minibatch_steps,
