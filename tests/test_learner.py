@@ -146,3 +146,48 @@ def test_set_reaches_a_non_ppo_learner_and_its_nested_configs():
         loops.parse_set(["ppo.learning_rate=1"], "exploration")
     with pytest.raises(ValueError, match=r"unknown exploration.model key\(s\) lstm; valid: hidden, lstm_size"):
         loops.make_config({"env_id": "FetchReach", "algo": "exploration"}, {"model.lstm": 3})
+
+
+def _batch(n: int, t: int, key=jax.random.PRNGKey(1)) -> rollout.Transition:
+    z = jnp.zeros((n, t))
+    obs = {"state": jax.random.normal(key, (n, t, 3))}
+    raw = jax.random.normal(jax.random.fold_in(key, 1), (n, t, 2))
+    return rollout.Transition(obs=obs, action=jnp.tanh(raw), extras=ppo.ActOutput(raw, z - 1.0),
+                              reward=jax.random.normal(jax.random.fold_in(key, 2), (n, t)), terminated=z > 0,
+                              truncated=z > 0, final_obs=obs, reset=z > 0)
+
+
+def test_linear_schedule_decays_over_the_runs_optimizer_steps():
+    """``lr_schedule="linear"`` reaches 0 after the run's last update, not after its first
+    (the schedule counts optimiser steps: epochs x minibatches per update)."""
+    import dataclasses
+
+    import optax
+
+    cfg = dataclasses.replace(SMALL, lr_schedule="linear")
+    total, per_update = 6, SMALL.num_updates_per_batch * SMALL.num_minibatches
+    lr = ppo.learning_rate(cfg, total)
+    learner = ppo.make(cfg, {"state": (3,)}, 2, total_updates=total)
+    state = learner.init(jax.random.PRNGKey(0))
+    update = jax.jit(learner.update)
+    batch = _batch(SMALL.num_sequences, SMALL.unroll_length)
+    def count(opt_state):  # the schedule's own step counter
+        is_schedule = lambda x: isinstance(x, optax.ScaleByScheduleState)  # noqa: E731
+        (schedule,) = [x for x in jax.tree.leaves(opt_state, is_leaf=is_schedule) if is_schedule(x)]
+        return int(schedule.count)
+
+    seen = []
+    for i in range(total):
+        seen.append(float(lr(count(state.opt_state))))
+        before = jax.flatten_util.ravel_pytree(state.params)[0]
+        state, _ = update(state, batch, jax.random.PRNGKey(10 + i))
+        assert not np.allclose(jax.flatten_util.ravel_pytree(state.params)[0], before), f"update {i} did not move"
+    np.testing.assert_allclose([seen[0], seen[total // 2], seen[-1]],
+                               [cfg.learning_rate, cfg.learning_rate / 2, cfg.learning_rate / total], rtol=1e-5)
+    assert count(state.opt_state) == total * per_update
+    assert float(lr(total * per_update)) == 0.0
+    # the engine passes the run's length; the saved config keeps 0, so a resume to a larger total re-derives it
+    setup = loops.build(loops.make_config({"env_id": "PointMassEasy", "num_envs": 8, "total_steps": 1600},
+                                          {"lr_schedule": "linear", "unroll_length": 10, "batch_size": 8,
+                                           "num_minibatches": 2}, {"episode_length": 100}))
+    assert setup.config.learner.schedule_updates == 0 and setup.total_iterations == 10

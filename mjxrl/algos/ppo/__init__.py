@@ -5,8 +5,8 @@
 """
 
 from mjxrl.algos.ppo.config import PPOConfig
-from mjxrl.algos.ppo.learner import ActOutput, PPOState, make, optimizer
+from mjxrl.algos.ppo.learner import ActOutput, PPOState, learning_rate, make, optimizer
 from mjxrl.algos.ppo.losses import UpdateData, gae
 from mjxrl.algos.ppo.program import program
 
-__all__ = ["ActOutput", "PPOConfig", "PPOState", "UpdateData", "gae", "make", "optimizer", "program"]
+__all__ = ["ActOutput", "PPOConfig", "PPOState", "UpdateData", "gae", "learning_rate", "make", "optimizer", "program"]

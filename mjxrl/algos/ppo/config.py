@@ -23,6 +23,7 @@ class PPOConfig:
     num_updates_per_batch: int = 4
     learning_rate: float = 1e-3
     lr_schedule: Literal["constant", "linear"] = "constant"
+    # PPO updates (iterations) over which the linear schedule decays to 0; 0: the run's length
     schedule_updates: int = 0
     entropy_cost: float = 1e-2
     discounting: float = 0.99

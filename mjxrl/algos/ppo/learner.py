@@ -49,12 +49,22 @@ class ActOutput:
     log_prob: jax.Array
 
 
-def optimizer(config: PPOConfig) -> optax.GradientTransformation:
-    """Adam with optional global-norm clipping and a linear learning-rate decay."""
-    lr: Any = config.learning_rate
-    if config.lr_schedule == "linear":
-        lr = optax.linear_schedule(config.learning_rate, 0.0, max(1, config.schedule_updates))
-    chain = [optax.adam(lr)]
+def learning_rate(config: PPOConfig, total_updates: int = 0) -> Any:
+    """The learning rate, per optimiser step: a constant, or a linear decay to 0 over
+    ``schedule_updates`` PPO updates (or ``total_updates`` when that is 0), each update being
+    ``num_updates_per_batch * num_minibatches`` optimiser steps."""
+    if config.lr_schedule != "linear":
+        return config.learning_rate
+    updates = config.schedule_updates or total_updates
+    if updates < 1:
+        raise ValueError("ppo.lr_schedule='linear' needs ppo.schedule_updates > 0 or the run's number of updates")
+    steps = updates * config.num_updates_per_batch * config.num_minibatches
+    return optax.linear_schedule(config.learning_rate, 0.0, steps)
+
+
+def optimizer(config: PPOConfig, total_updates: int = 0) -> optax.GradientTransformation:
+    """Adam with optional global-norm clipping and the learning rate of :func:`learning_rate`."""
+    chain = [optax.adam(learning_rate(config, total_updates))]
     if config.max_grad_norm > 0:
         chain.insert(0, optax.clip_by_global_norm(config.max_grad_norm))
     return optax.chain(*chain)
@@ -73,6 +83,7 @@ def make(
     obs_spec: Any,
     action_size: int,
     constrain_minibatches: Callable[[Any], Any] | None = None,
+    total_updates: int = 0,
 ) -> learner_lib.Learner:
     """A PPO learner for observations like ``obs_spec`` and ``action_size`` actions in [-1, 1].
 
@@ -86,6 +97,9 @@ def make(
         shuffled minibatches (leading axes ``[num_minibatches, batch_size]``); a caller
         running on several devices passes a sharding constraint on axis 1 so that each
         device computes the gradient of its part of every minibatch.
+      total_updates: the run's PPO updates, the linear schedule's length when
+        ``config.schedule_updates`` is 0 (the engine passes it; never written to the config,
+        so a resume to a larger total stretches the schedule).
     """
     config.validate()
     shapes = _shapes(obs_spec)
@@ -97,7 +111,7 @@ def make(
         norm_spec: Any = {k: jax.ShapeDtypeStruct(s, jnp.float32) for k, s in shapes.items() if len(s) == 1}
     else:
         norm_spec = jax.ShapeDtypeStruct(shapes, jnp.float32)
-    opt = optimizer(config)
+    opt = optimizer(config, total_updates)
 
     def init(key: jax.Array) -> PPOState:
         k_pi, k_v = jax.random.split(key)

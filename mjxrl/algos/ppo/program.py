@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any, Callable
 
@@ -24,10 +23,9 @@ def program(config: PPOConfig, env: core.Env, train: Any,
         )
     num_unrolls = config.num_sequences // train.num_envs
     per_iteration = num_unrolls * config.unroll_length * train.num_envs
-    if config.lr_schedule == "linear" and config.schedule_updates == 0:
-        config = dataclasses.replace(config, schedule_updates=max(1, math.ceil(train.total_steps / per_iteration)))
+    total_updates = max(1, math.ceil(train.total_steps / per_iteration))
     obs_spec = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
-    learner = make(config, obs_spec, env.action_size, constrain(1, config.batch_size))
+    learner = make(config, obs_spec, env.action_size, constrain(1, config.batch_size), total_updates)
     vec = wrappers.VecEnv(env, train.num_envs, train.reset_pool)
 
     def evaluate(learner_state, key):
