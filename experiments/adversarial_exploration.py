@@ -123,7 +123,7 @@ def run_methods(task: str, variants: dict[str, ae.ExplorationConfig], budget: Bu
         again = resume and checkpoint.latest_step(run_dir / "checkpoints") is not None
         print(f"{task} {name}: {'resuming' if again else 'training'} in {run_dir}", flush=True)
         t0 = time.perf_counter()
-        res = loops.train(config, out_dir=run_dir, resume=again)
+        res = loops.train(config, out_dir=run_dir, resume=again, overwrite=not again)
         seconds = time.perf_counter() - t0
         samples, success = curves(run_dir, budget.seeds)
         results[name] = {"method": cfg.method, "samples": samples, "success_per_seed": success.tolist(),

@@ -41,6 +41,8 @@ def _train_parser(sub) -> None:
     )
     p.add_argument("--out", default=None, help="run folder (default: runs/ENV_ID-TIMESTAMP)")
     p.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR from its last checkpoint")
+    p.add_argument("--overwrite", action="store_true",
+                   help="--out already holds a run: move it aside (to OUT.old-TIME) and start again")
     p.add_argument(
         "--set",
         action="append",
@@ -81,7 +83,7 @@ def enable_compile_cache(arg: str | None) -> str | None:
 
 
 def _cmd_train(args) -> int:
-    from mjxrl import loops
+    from mjxrl import loops, run_config
 
     enable_compile_cache(args.compile_cache)
 
@@ -100,10 +102,9 @@ def _cmd_train(args) -> int:
         registry.get(args.algo)  # an unknown --algo lists the valid ones
     if args.resume:
         out = pathlib.Path(args.resume)
-        cfg_path = out / "config.json"
-        if not cfg_path.exists():
-            raise SystemExit(f"mjxrl: {cfg_path} not found; --resume needs a folder written by `mjxrl train`")
-        saved = json.loads(cfg_path.read_text())
+        if args.out is not None and pathlib.Path(args.out) != out:
+            raise SystemExit(f"mjxrl: --resume {out} continues the run in that folder; drop --out {args.out}")
+        saved = run_config.read_saved(out)
         if args.env_id and args.env_id != saved["train"]["env_id"]:
             raise SystemExit(f"mjxrl: {out} is a {saved['train']['env_id']} run, not {args.env_id}")
         algo = saved["train"].get("algo", "ppo")
@@ -121,7 +122,16 @@ def _cmd_train(args) -> int:
         learner, env = sets["learner"], sets["env"]
         out = pathlib.Path(args.out or f"runs/{args.env_id}-{time.strftime('%Y%m%d-%H%M%S')}")
     config = loops.make_config(train, learner, env)
-    result = loops.train(config, out_dir=out, resume=bool(args.resume), verbose=not args.quiet)
+    try:
+        result = loops.train(config, out_dir=out, resume=bool(args.resume), verbose=not args.quiet,
+                             overwrite=args.overwrite)
+    except KeyboardInterrupt:
+        from mjxrl import checkpoint
+
+        step = checkpoint.latest_step(out / "checkpoints") if (out / "checkpoints").exists() else None
+        where = f"the last checkpoint is iteration {step}" if step is not None else "no checkpoint was written yet"
+        print(f"mjxrl: interrupted; {where}. Continue with: mjxrl train --resume {out}", file=sys.stderr)
+        return 130
     last = [r for r in result.metrics if r["iteration"] == result.metrics[-1]["iteration"]] if result.metrics else []
     for r in last:
         scores = [f"episode return {r['episode_return']:.2f}"] if "episode_return" in r else []

@@ -15,6 +15,17 @@ def field_names(cls_or_obj: Any) -> list[str]:
     return [f.name for f in dataclasses.fields(cls_or_obj)]
 
 
+def _int(value: Any, name: str) -> int:
+    """An int field's value: integers and integral strings like ``1e6`` only (``7.9`` is an error)."""
+    try:
+        number = float(value) if isinstance(value, str) else value
+        if isinstance(number, bool) or not float(number).is_integer():
+            raise ValueError
+        return int(number)
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f"bad value {value!r} for {name}: expected an integer") from None
+
+
 def _coerce(value: Any, annotation: Any, name: str) -> Any:
     """Coerce a (possibly string) value to a field's annotated type."""
     origin = typing.get_origin(annotation)
@@ -37,7 +48,12 @@ def _coerce(value: Any, annotation: Any, name: str) -> Any:
         raise ValueError(f"bad value {value!r} for {name}: expected {annotation}")
     if origin in (tuple, list):
         if isinstance(value, str):
-            value = json.loads(value if value.startswith("[") else f"[{value}]")
+            try:
+                value = json.loads(value if value.startswith("[") else f"[{value}]")
+            except json.JSONDecodeError:
+                raise ValueError(f"bad value {value!r} for {name}: expected a list like 64,64 or [64, 64]") from None
+        if not isinstance(value, (list, tuple)):
+            raise ValueError(f"bad value {value!r} for {name}: expected a list like 64,64 or [64, 64]")
         inner = args[0] if args else Any
         seq = [_coerce(v, inner, name) for v in value]
         return tuple(seq) if origin is tuple else seq
@@ -48,14 +64,15 @@ def _coerce(value: Any, annotation: Any, name: str) -> Any:
                 return True
             if low in ("0", "false", "no", "off"):
                 return False
-            raise ValueError(f"bad value {value!r} for {name}: expected a bool")
+            raise ValueError(f"bad value {value!r} for {name}: expected a bool (true/false)")
         return bool(value)
     if annotation is int:
-        if isinstance(value, float) and not value.is_integer():
-            raise ValueError(f"bad value {value!r} for {name}: expected an int")
-        return int(float(value)) if isinstance(value, str) else int(value)
+        return _int(value, name)
     if annotation is float:
-        return float(value)
+        try:
+            return float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"bad value {value!r} for {name}: expected a number") from None
     if annotation is str:
         return str(value)
     return value

@@ -12,12 +12,14 @@ a one-device mesh.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
-import json
 import math
 import pathlib
+import signal
 import sys
+import threading
 import time
 from typing import Any, Callable
 
@@ -26,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from mjxrl import checkpoint, core, program as program_lib, registry, sharding, wrappers
+from mjxrl import checkpoint, core, program as program_lib, registry, run_config, sharding, wrappers
 from mjxrl.run_config import ExperimentConfig, TrainConfig, make_config, parse_set  # noqa: F401 - the engine's API
 
 SEED_AXIS = sharding.SEED_AXIS
@@ -219,12 +221,15 @@ def train(
     resume: bool = False,
     verbose: bool = True,
     stop_after_chunks: int | None = None,
+    overwrite: bool = False,
 ) -> TrainResult:
     """Train until ``config.train.total_steps`` env steps, logging and checkpointing into ``out_dir``.
 
     With ``resume=True`` the latest checkpoint in ``out_dir/checkpoints`` is restored and
-    training continues; the result equals never having stopped. ``stop_after_chunks``
-    ends early (tests, interactive use); a later ``resume`` continues.
+    training continues; the result equals never having stopped. A folder that already
+    holds a run is refused without ``resume``, unless ``overwrite`` moves it aside (to
+    ``<out_dir>.old-<time>``). ``stop_after_chunks`` ends early (tests, interactive use); a
+    later ``resume`` continues.
     """
     from mjxrl import logging as logs
 
@@ -237,12 +242,12 @@ def train(
     start_iter = 0
     logger = None
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        checkpoint.write_json(out / "config.json", setup.config.to_json())
         if resume:
-            state, meta = checkpoint.restore(out / "checkpoints", state)
-            state = place(setup, state)
-            start_iter = int(meta["iteration"])
+            state, start_iter = _restore_for_resume(setup, out, state)
+        else:
+            _claim(out, overwrite)
+        out.mkdir(parents=True, exist_ok=True)
+        checkpoint.write_json(out / "config.json", setup.config.to_json())  # once the run is known to start
         logger = logs.RunLogger(out, keep_until_iteration=start_iter if resume else 0)
     elif resume:
         raise ValueError("resume needs out_dir (the run folder)")
@@ -270,31 +275,39 @@ def train(
             logger.log(rows)
         if verbose:
             _progress(rows, 0, setup, float("nan"), None, 0)
-    while iteration < setup.total_iterations:
-        t0 = time.time()
-        state, metrics = chunk(state)
-        rows = _per_seed(metrics, tc.num_seeds)  # one host sync per chunk
-        dt = time.time() - t0
-        iteration += k
-        chunks_done += 1
-        env_steps = iteration * setup.steps_per_iteration
-        sps = k * setup.steps_per_iteration * tc.num_seeds / dt
-        if t_loop is None:
-            t_loop = time.time()
-            steady_from = iteration
-        for s, row in enumerate(rows):
-            row.update(seed=tc.seed + s, iteration=iteration, env_steps=env_steps, wall_s=time.time() - t_start, steps_per_s=sps)
-        if tc.eval_every_chunks and chunks_done % tc.eval_every_chunks == 0 and setup.program.evaluate is not None:
-            _attach_eval(setup, state, rows)
-        history.extend(rows)
-        if logger is not None:
-            logger.log(rows)
-            if chunks_done % tc.checkpoint_every_chunks == 0 or iteration >= setup.total_iterations:
-                checkpoint.save(out / "checkpoints", iteration, state, {"iteration": iteration, "env_steps": env_steps})
-        if verbose:
-            _progress(rows, iteration, setup, sps, t_loop, steady_from)
-        if stop_after_chunks is not None and chunks_done >= stop_after_chunks:
-            break
+    with _deferred_interrupts() as interrupted:
+        while iteration < setup.total_iterations:
+            t0 = time.time()
+            state, metrics = chunk(state)
+            rows = _per_seed(metrics, tc.num_seeds)  # one host sync per chunk
+            dt = time.time() - t0
+            iteration += k
+            chunks_done += 1
+            env_steps = iteration * setup.steps_per_iteration
+            sps = k * setup.steps_per_iteration * tc.num_seeds / dt
+            if t_loop is None:
+                t_loop = time.time()
+                steady_from = iteration
+            for s, row in enumerate(rows):
+                row.update(seed=tc.seed + s, iteration=iteration, env_steps=env_steps, wall_s=time.time() - t_start, steps_per_s=sps)
+            if tc.eval_every_chunks and chunks_done % tc.eval_every_chunks == 0 and setup.program.evaluate is not None:
+                _attach_eval(setup, state, rows)
+            history.extend(rows)
+            meta = {"iteration": iteration, "env_steps": env_steps}
+            stop = interrupted()
+            due = chunks_done % tc.checkpoint_every_chunks == 0 or iteration >= setup.total_iterations
+            if logger is not None:
+                logger.log(rows)
+                if due or stop:
+                    checkpoint.save(out / "checkpoints", iteration, state, meta)
+            if verbose:
+                _progress(rows, iteration, setup, sps, t_loop, steady_from)
+            if stop:
+                if logger is not None:
+                    logger.close()
+                raise KeyboardInterrupt(f"interrupted after iteration {iteration}")
+            if stop_after_chunks is not None and chunks_done >= stop_after_chunks:
+                break
     if tc.eval_at_end and history and setup.program.evaluate is not None and not _has_eval(history[-1]):
         last = history[-tc.num_seeds :]
         _attach_eval(setup, state, last)
@@ -363,13 +376,62 @@ def _progress(rows, iteration, setup: Setup, sps, t_loop, steady_from) -> None:
     )
 
 
+@contextlib.contextmanager
+def _deferred_interrupts():
+    """While training: the first Ctrl-C (SIGINT) lets the chunk in flight finish, its
+    checkpoint be written and then stops (``KeyboardInterrupt``); a second one stops at once."""
+    hits: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: False
+        return
+
+    def handler(signum, frame):
+        if hits:
+            raise KeyboardInterrupt
+        hits.append(signum)
+        print("\nmjxrl: stopping after this chunk and its checkpoint (Ctrl-C again to stop now)", file=sys.stderr,
+              flush=True)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield lambda: bool(hits)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _claim(out: pathlib.Path, overwrite: bool) -> None:
+    """Refuse (or, with ``overwrite``, move aside) a folder that already holds a run."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a folder; pass a folder for the run")
+    if not (out / "config.json").exists() and not (out / "checkpoints").exists():
+        return
+    if not overwrite:
+        raise ValueError(f"{out} already holds a run; continue it with `mjxrl train --resume {out}`, "
+                         "or pass --overwrite to move it aside and start again")
+    aside = out.with_name(f"{out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.rename(aside)
+    print(f"mjxrl: moved the previous run in {out} to {aside}", file=sys.stderr, flush=True)
+
+
+def _restore_for_resume(setup: Setup, out: pathlib.Path, like: TrainState) -> tuple[TrainState, int]:
+    """The latest checkpoint in ``out`` restored into ``like``'s structure; a checkpoint that does
+    not fit the requested config is an error naming every setting that differs from the saved one."""
+    try:
+        state, meta = checkpoint.restore(out / "checkpoints", like)
+    except checkpoint.CheckpointError as exc:
+        saved = run_config.read_saved(out) if (out / "config.json").exists() else {}
+        diff = run_config.differences(saved, setup.config.to_json()) if saved else []
+        if diff:
+            raise checkpoint.CheckpointError(f"{exc}. The requested config differs from the run's: "
+                                             + "; ".join(diff)) from None
+        raise
+    return place(setup, state), int(meta["iteration"])
+
+
 def load_run(run_dir: str | pathlib.Path) -> tuple[Setup, TrainState]:
     """Rebuild a run's setup from ``config.json`` and restore its latest checkpoint."""
     run_dir = pathlib.Path(run_dir)
-    cfg_path = run_dir / "config.json"
-    if not cfg_path.exists():
-        raise FileNotFoundError(f"{cfg_path} not found: pass a folder written by `mjxrl train --out`")
-    config = ExperimentConfig.from_json(json.loads(cfg_path.read_text()))
+    config = ExperimentConfig.from_json(run_config.read_saved(run_dir))
     setup = build(config)
     state, _ = checkpoint.restore(run_dir / "checkpoints", init_states(setup))
     return setup, place(setup, state)

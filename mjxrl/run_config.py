@@ -5,6 +5,8 @@ and ``--set section.key=value`` parsing. Every learner config comes from the reg
 from __future__ import annotations
 
 import dataclasses
+import json
+import pathlib
 from typing import Any
 
 from mjxrl import config as config_lib
@@ -120,3 +122,29 @@ def _guess_section(key: str, algo: str, learner_cls: type) -> tuple[str, str]:
         f"{algo}.{k}" for k in config_lib.field_names(learner_cls)
     ]
     raise ValueError(f"unknown config key {key!r}; valid: {', '.join(valid)}, env.<env field>")
+
+
+def read_saved(run_dir: str | pathlib.Path) -> dict[str, Any]:
+    """A run folder's ``config.json`` as a dict (errors name the file and the fix)."""
+    path = pathlib.Path(run_dir) / "config.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: pass a folder written by `mjxrl train --out`")
+    try:
+        saved = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path} is not valid JSON ({exc}); restore it or start a new run") from None
+    if not isinstance(saved, dict) or not isinstance(saved.get("train"), dict) or "env_id" not in saved["train"]:
+        raise ValueError(f"{path} holds no train.env_id: not a config written by `mjxrl train`")
+    return saved
+
+
+def differences(saved: dict[str, Any], requested: dict[str, Any], prefix: str = "") -> list[str]:
+    """``section.field: saved -> requested`` for every field two ``to_json`` dicts disagree on."""
+    out = []
+    for key in sorted(set(saved) | set(requested)):
+        a, b = saved.get(key), requested.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: {a!r} (saved) -> {b!r} (requested)")
+    return out

@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import csv
+import json
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 
-from mjxrl import cli
+from mjxrl import checkpoint, cli
 
 from conftest import SMALL_ENV, SMALL_PPO, SMALL_TRAIN
 
@@ -68,3 +73,75 @@ def test_compile_cache_flag(tmp_path, monkeypatch):
         assert cli.enable_compile_cache(str(target)) == str(tmp_path / "theirs"), "JAX's own setting wins"
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+def _small_run(out, *extra):
+    sets = [f"env.{k}={v}" for k, v in SMALL_ENV.items()]
+    sets += [f"ppo.{k}={list(v) if isinstance(v, tuple) else v}" for k, v in SMALL_PPO.items()]
+    sets += [f"train.iterations_per_chunk={SMALL_TRAIN['iterations_per_chunk']}", "train.eval_at_end=false"]
+    args = ["train", "PointMassEasy", "--num-envs", "8", "--total-steps", "640", "--out", str(out)]
+    return args + sum((["--set", s] for s in sets), []) + ["--quiet", "--compile-cache", "none", *extra]
+
+
+def test_existing_run_folder_is_refused_unless_resumed_or_overwritten(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli.main(_small_run(out)) == 0
+    rows = (out / "metrics.csv").read_text()
+    assert cli.main(_small_run(out)) == 2
+    assert f"{out} already holds a run; continue it with `mjxrl train --resume {out}`" in capsys.readouterr().err
+    assert (out / "metrics.csv").read_text() == rows, "a refused run leaves the folder as it was"
+    assert cli.main(_small_run(out, "--overwrite")) == 0
+    (aside,) = tmp_path.glob("run.old-*")
+    assert (aside / "metrics.csv").read_text() == rows and (out / "metrics.csv").exists()
+
+
+def test_refused_resume_names_the_conflict_and_keeps_the_config(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli.main(_small_run(out)) == 0
+    saved = (out / "config.json").read_bytes()
+    capsys.readouterr()
+    assert cli.main(["train", "--resume", str(out), "--num-envs", "16", "--quiet", "--compile-cache", "none"]) == 2
+    err = capsys.readouterr().err
+    assert "train.num_envs: 8 (saved) -> 16 (requested)" in err, err
+    assert (out / "config.json").read_bytes() == saved, "a refused resume does not rewrite config.json"
+    assert cli.main(["eval", str(out), "--episodes", "2"]) == 0  # the folder still evaluates
+
+
+@pytest.mark.parametrize("kv,message", [
+    ("ppo.learning_rate=abc", "bad value 'abc' for ppo.learning_rate: expected a number"),
+    ("ppo.policy_hidden=abc", "bad value 'abc' for ppo.policy_hidden: expected a list"),
+    ("train.num_envs=7.9", "bad value '7.9' for train.num_envs: expected an integer"),
+])
+def test_bad_set_values_name_the_key_and_type(kv, message, capsys):
+    assert cli.main(["train", "PointMassEasy", "--set", kv]) == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("text,message", [("{\"train\": {", "is not valid JSON"), ("{}", "holds no train.env_id")])
+def test_broken_config_json_is_one_clear_line(tmp_path, text, message, capsys):
+    (tmp_path / "config.json").write_text(text)
+    assert cli.main(["eval", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path / "config.json") in err and message in err and "Traceback" not in err
+
+
+def test_ctrl_c_says_how_to_resume(tmp_path):
+    out = tmp_path / "run"
+    args = _small_run(out)
+    args[args.index("--total-steps") + 1] = str(640 * 500)
+    code = "import sys; from mjxrl.cli import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.time() + 240
+    while checkpoint.latest_step(out / "checkpoints") is None and proc.poll() is None:
+        assert time.time() < deadline, "no checkpoint within 240 s"
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert f"Continue with: mjxrl train --resume {out}" in err and "Traceback" not in err, err[-2000:]
+    # the chunk in flight finished and was checkpointed: the latest checkpoint has every logged row
+    step = checkpoint.latest_step(out / "checkpoints")
+    assert f"the last checkpoint is iteration {step}" in err
+    rows = list(csv.DictReader((out / "metrics.csv").open()))
+    assert int(float(rows[-1]["iteration"])) == step and json.loads((out / "config.json").read_text())["train"]["num_envs"] == 8
