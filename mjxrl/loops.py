@@ -12,14 +12,11 @@ a one-device mesh.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import functools
 import math
 import pathlib
-import signal
 import sys
-import threading
 import time
 from typing import Any, Callable
 
@@ -28,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from mjxrl import checkpoint, core, program as program_lib, registry, run_config, sharding, wrappers
+from mjxrl import checkpoint, core, program as program_lib, registry, run_config, run_folder, sharding, wrappers
 from mjxrl.run_config import ExperimentConfig, TrainConfig, make_config, parse_set  # noqa: F401 - the engine's API
 
 SEED_AXIS = sharding.SEED_AXIS
@@ -245,7 +242,7 @@ def train(
         if resume:
             state, start_iter = _restore_for_resume(setup, out, state)
         else:
-            _claim(out, overwrite)
+            run_folder.claim(out, overwrite)
         out.mkdir(parents=True, exist_ok=True)
         checkpoint.write_json(out / "config.json", setup.config.to_json())  # once the run is known to start
         logger = logs.RunLogger(out, keep_until_iteration=start_iter if resume else 0)
@@ -275,7 +272,7 @@ def train(
             logger.log(rows)
         if verbose:
             _progress(rows, 0, setup, float("nan"), None, 0)
-    with _deferred_interrupts() as interrupted:
+    with run_folder.deferred_interrupts() as interrupted:
         while iteration < setup.total_iterations:
             t0 = time.time()
             state, metrics = chunk(state)
@@ -374,43 +371,6 @@ def _progress(rows, iteration, setup: Setup, sps, t_loop, steady_from) -> None:
         file=sys.stderr,
         flush=True,
     )
-
-
-@contextlib.contextmanager
-def _deferred_interrupts():
-    """While training: the first Ctrl-C (SIGINT) lets the chunk in flight finish, its
-    checkpoint be written and then stops (``KeyboardInterrupt``); a second one stops at once."""
-    hits: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
-        yield lambda: False
-        return
-
-    def handler(signum, frame):
-        if hits:
-            raise KeyboardInterrupt
-        hits.append(signum)
-        print("\nmjxrl: stopping after this chunk and its checkpoint (Ctrl-C again to stop now)", file=sys.stderr,
-              flush=True)
-
-    previous = signal.signal(signal.SIGINT, handler)
-    try:
-        yield lambda: bool(hits)
-    finally:
-        signal.signal(signal.SIGINT, previous)
-
-
-def _claim(out: pathlib.Path, overwrite: bool) -> None:
-    """Refuse (or, with ``overwrite``, move aside) a folder that already holds a run."""
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file, not a folder; pass a folder for the run")
-    if not (out / "config.json").exists() and not (out / "checkpoints").exists():
-        return
-    if not overwrite:
-        raise ValueError(f"{out} already holds a run; continue it with `mjxrl train --resume {out}`, "
-                         "or pass --overwrite to move it aside and start again")
-    aside = out.with_name(f"{out.name}.old-{time.strftime('%Y%m%d-%H%M%S')}")
-    out.rename(aside)
-    print(f"mjxrl: moved the previous run in {out} to {aside}", file=sys.stderr, flush=True)
 
 
 def _restore_for_resume(setup: Setup, out: pathlib.Path, like: TrainState) -> tuple[TrainState, int]:
