@@ -145,3 +145,12 @@ def test_ctrl_c_says_how_to_resume(tmp_path):
     assert f"the last checkpoint is iteration {step}" in err
     rows = list(csv.DictReader((out / "metrics.csv").open()))
     assert int(float(rows[-1]["iteration"])) == step and json.loads((out / "config.json").read_text())["train"]["num_envs"] == 8
+
+
+def test_out_that_is_a_file_and_resume_with_another_out_are_refused(tmp_path, capsys):
+    target = tmp_path / "afile"
+    target.write_text("not a folder")
+    assert cli.main(_small_run(target)) == 2
+    assert f"--out {target} is a file, not a folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="drop --out"):
+        cli.main(["train", "--resume", str(tmp_path / "a"), "--out", str(tmp_path / "b")])
