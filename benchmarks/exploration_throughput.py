@@ -29,6 +29,7 @@ from benchmarks.train_throughput import device_name, versions
 from mjxrl import config as config_lib
 from mjxrl import loops
 from mjxrl.algos import exploration as ae
+from mjxrl.algos.exploration import program as ae_program
 from mjxrl.algos import inverse_dynamics as idm
 
 def stepped_episode_losses(state, config, states, actions, params=None):
@@ -79,7 +80,7 @@ def profile(env_id: str, overrides: dict, seeds: int, num_envs: int, repeats: in
     collect = jax.jit(jax.vmap(lambda ts: loops.collect(setup, ts, (loops.SEED_AXIS,))[0], axis_name=loops.SEED_AXIS))
     batch = jax.block_until_ready(collect(state))
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
-    model = learner_parts(setup)
+    model = ae_program.inverse_model(setup.config.learner, setup.env, setup.config.train)  # its with_model part
     timers = {
         "collect": lambda: _time(collect, state, repeats=repeats),
         "update": lambda: _time(seeds_map(learner.update), state.learner, batch, keys, repeats=repeats),
@@ -99,16 +100,6 @@ def profile(env_id: str, overrides: dict, seeds: int, num_envs: int, repeats: in
     if "update_s" in out and "model_update_s" in out:
         out["agent_update_s"] = out["update_s"] - out["model_update_s"]
     return out
-
-
-def learner_parts(setup):
-    """The inverse-model learner of the program (its ``with_model`` model part)."""
-    cfg = setup.config.learner
-    env = setup.env
-    spec = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
-    return idm.make(cfg.model, spec[ae.STATE_KEY].shape[-1], cfg.model_action_size(setup.config.train.env_id,
-                    env.action_size), capacity=4 * setup.config.train.num_envs, horizon=env.episode_length,
-                    batches_per_episode=cfg.model_batches_per_episode, state_key=ae.STATE_KEY)
 
 
 def main(argv=None) -> int:

@@ -273,6 +273,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=0, help="0: the budget's (20, quick 3)")
     p.add_argument("--quick", action="store_true", help="CPU-sized budget")
     p.add_argument("--out", default=str(RESULTS), help="results folder (default experiments/results)")
+    p.add_argument("--model-sample", choices=("transitions", "episodes"), default=None,
+                   help="inverse-model minibatches: uniform transitions (default) or whole episodes")
     p.add_argument("--resume", action="store_true", help="continue killed variants from their checkpoints")
     p.add_argument("--runs", default=None, help="folder of the variants' run folders (default <out>/<exp>/runs)")
     p.add_argument("--devices", type=int, default=0, help="devices the envs are sharded over (0: every device)")
@@ -287,6 +289,9 @@ def main(argv: list[str] | None = None) -> int:
     budget = quick_budget() if args.quick else Budget()
     if args.seeds:
         budget = dataclasses.replace(budget, seeds=args.seeds)
+    if args.model_sample:
+        model = dataclasses.replace(budget.config.model, sample=args.model_sample)
+        budget = dataclasses.replace(budget, config=dataclasses.replace(budget.config, model=model))
     for task in tasks:
         run_experiment(args.experiment, task, budget, args.quick, methods, pathlib.Path(args.out), args.resume,
                        args.devices, pathlib.Path(args.runs) if args.runs else None)

@@ -311,7 +311,7 @@ def train(
         if verbose:
             for r in last:
                 scores = ", ".join(f"{k[5:]} {r[k]:.3f} +- {r[k + '_std']:.3f}" for k in _eval_keys(r))
-                print(f"eval seed {int(r['seed'])}: {scores} ({_eval_size(setup)})", file=sys.stderr, flush=True)
+                print(f"eval seed {int(r['seed'])}: {scores}", file=sys.stderr, flush=True)
         if logger is not None:
             logger.rewrite_last(last)
     if logger is not None:
@@ -326,10 +326,6 @@ def _eval_keys(row: dict[str, Any]) -> list[str]:
 
 def _has_eval(row: dict[str, Any]) -> bool:
     return bool(_eval_keys(row))
-
-
-def _eval_size(setup: Setup) -> str:
-    return "deterministic policy" if setup.config.train.algo == "ppo" else "evaluation"
 
 
 @functools.lru_cache(maxsize=8)

@@ -128,7 +128,7 @@ def collect(vec: wrappers.VecEnv, learner: learner_lib.Learner, learner_state: A
         env_state, carry, key = c
         steps, env_state, carry_next, key, summary = unroll(vec, learner, learner_state, env_state, carry, key,
                                                             unroll_length, axis_names)
-        return (env_state, carry_next, key), (steps.replace(carry0=_start_carry(learner, carry, env_state, steps)), summary)
+        return (env_state, carry_next, key), (steps.replace(carry0=_start_carry(learner, carry, steps)), summary)
 
     (env_state, carry, key), (steps, summary) = jax.lax.scan(one, (env_state, carry, key), None, length=num_unrolls)
     # [U, T, N, ...] -> [U*N, T, ...]; carry0 [U, N, ...] -> [U*N, ...]
@@ -138,7 +138,7 @@ def collect(vec: wrappers.VecEnv, learner: learner_lib.Learner, learner_state: A
     return batch, env_state, carry, key, summary
 
 
-def _start_carry(learner, carry, env_state, steps):
+def _start_carry(learner, carry, steps):
     # the carry each sequence starts from, as the policy saw it (after any reset at step 0)
     return learner_lib.reset_carry(learner, carry, steps.reset[0])
 

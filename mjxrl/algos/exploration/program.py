@@ -78,6 +78,17 @@ def collector(config: ExplorationConfig, env_id: str, state_size: int, action_si
     return collectors.warmup(inner, config.warmup(env_id), action_size), reward
 
 
+def inverse_model(config: ExplorationConfig, env: core.Env, train: Any) -> learner_lib.Learner:
+    """The inverse-model learner (model + buffer Z_I of every episode of the run, unless
+    ``buffer_episodes`` caps it) for ``train.num_envs`` episodes per round."""
+    state_size = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs[STATE_KEY].shape[-1]
+    rounds = math.ceil(train.total_steps / (train.num_envs * env.episode_length))
+    return idm.make(config.model, state_size, config.model_action_size(train.env_id, env.action_size),
+                    capacity=config.buffer_episodes or rounds * train.num_envs, horizon=env.episode_length,
+                    batches_per_episode=config.model_batches_per_episode, state_key=STATE_KEY,
+                    record_losses=config.record_losses)
+
+
 def program(config: ExplorationConfig, env: core.Env, train: Any,
             constrain: Callable[[int, int], Any]) -> program_lib.Program:
     """The exploration program for ``config.method`` on ``train.env_id`` with ``train.num_envs`` episodes per round."""
@@ -88,10 +99,7 @@ def program(config: ExplorationConfig, env: core.Env, train: Any,
                          f"{env_id} has {', '.join(spec)}")
     state_size, action_size = spec[STATE_KEY].shape[-1], env.action_size
     model_actions = config.model_action_size(env_id, action_size)
-    rounds = math.ceil(train.total_steps / (num_envs * horizon))
-    model = idm.make(config.model, state_size, model_actions, capacity=config.buffer_episodes or rounds * num_envs,
-                     horizon=horizon, batches_per_episode=config.model_batches_per_episode, state_key=STATE_KEY,
-                     record_losses=config.record_losses)
+    model = inverse_model(config, env, train)
     policy, reward = collector(config, env_id, state_size, action_size, num_envs, horizon,
                                adversarial_reward(config, model_actions), constrain)
     learner = learner_lib.with_model(policy, model, reward)

@@ -59,7 +59,7 @@ class PPOConfig:
     matmul_precision: Literal["highest", "high", "default"] = "highest"
     # dtype of the MLP networks' matmuls and activations (parameters, optimiser, losses and
     # log-probabilities stay float32): "bfloat16" for the update's memory- and math-bound
-    # value MLP on a GPU (benchmarks/NOTES.md, issue-8 entry 17); not for recurrent policies
+    # value MLP on a GPU (benchmarks/NOTES.md, the traced PPO update); not for recurrent policies
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
     # optimise all network parameters as one flat vector: the same update up to float
     # rounding (Adam is elementwise; measured 9e-8 after one step), but each minibatch step
