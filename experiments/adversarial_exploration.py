@@ -38,7 +38,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from mjxrl import checkpoint, loops
+from mjxrl import checkpoint, files, loops
 from mjxrl import config as config_lib
 from mjxrl.algos import exploration as ae
 from mjxrl.algos import inverse_dynamics as idm
@@ -174,7 +174,7 @@ def plot_curves(path: pathlib.Path, title: str, runs: dict[str, Any]) -> None:
     ax.set(xlabel="collected samples", ylabel="success rate", title=title, ylim=(0, 1))
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    files.write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=120), binary=True)
     plt.close(fig)
 
 
@@ -199,7 +199,7 @@ def plot_kde(path: pathlib.Path, title: str, losses: dict[str, np.ndarray], delt
     ax.set(xlabel="L_I", ylabel="density", title=title)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    files.write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=120), binary=True)
     plt.close(fig)
     return modes
 
@@ -214,8 +214,7 @@ def _write(exp: str, task: str, payload: dict[str, Any], out: pathlib.Path) -> p
     folder = out / exp
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{task}.json"
-    path.write_text(json.dumps(payload, indent=1))
-    return path
+    return files.write_text(path, json.dumps(payload, indent=1))
 
 
 def variants_for(exp: str, cfg: ae.ExplorationConfig, methods: list[str]) -> dict[str, ae.ExplorationConfig]:

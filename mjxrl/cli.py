@@ -12,6 +12,17 @@ import time
 from mjxrl import config as config_lib
 from mjxrl import registry
 
+# Exit codes, one per kind of outcome (README, "Exit codes").
+EXIT_OK = 0
+EXIT_FAILED = 1  # the run could not go on: disk full, damaged checkpoint, other OS errors
+EXIT_USAGE = 2  # bad input: unknown env or key, bad value, refused folder (argparse's code too)
+EXIT_SIGINT = 128 + 2  # stopped by Ctrl-C after checkpointing
+EXIT_SIGTERM = 128 + 15  # stopped by SIGTERM after checkpointing
+
+
+class UsageError(ValueError):
+    """The command line asks for something that cannot be done; the message says what to change."""
+
 
 def _train_parser(sub) -> None:
     p = sub.add_parser(
@@ -103,20 +114,20 @@ def _cmd_train(args) -> int:
     if args.resume:
         out = pathlib.Path(args.resume)
         if args.out is not None and pathlib.Path(args.out) != out:
-            raise SystemExit(f"mjxrl: --resume {out} continues the run in that folder; drop --out {args.out}")
+            raise UsageError(f"--resume {out} continues the run in that folder; drop --out {args.out}")
         saved = run_config.read_saved(out)
         if args.env_id and args.env_id != saved["train"]["env_id"]:
-            raise SystemExit(f"mjxrl: {out} is a {saved['train']['env_id']} run, not {args.env_id}")
+            raise UsageError(f"{out} is a {saved['train']['env_id']} run, not {args.env_id}")
         algo = saved["train"].get("algo", "ppo")
         if args.algo is not None and args.algo != algo:
-            raise SystemExit(f"mjxrl: {out} is an --algo {algo} run, not {args.algo}")
+            raise UsageError(f"{out} is an --algo {algo} run, not {args.algo}")
         sets = loops.parse_set(args.set, algo)
         train = {**saved["train"], **flags, **sets["train"]}
         learner = {**saved.get(algo, {}), **sets["learner"]}
         env = {**saved["env"], **sets["env"]}
     else:
         if not args.env_id:
-            raise SystemExit("mjxrl train: give an ENV_ID (see `mjxrl list`) or --resume DIR")
+            raise UsageError("give an ENV_ID (see `mjxrl list`) or --resume DIR")
         sets = loops.parse_set(args.set, args.algo or "ppo")
         train = {"env_id": args.env_id, **flags, **sets["train"]}
         learner, env = sets["learner"], sets["env"]
@@ -125,20 +136,31 @@ def _cmd_train(args) -> int:
     try:
         result = loops.train(config, out_dir=out, resume=bool(args.resume), verbose=not args.quiet,
                              overwrite=args.overwrite)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        import signal
+
         from mjxrl import checkpoint
 
         step = checkpoint.latest_step(out / "checkpoints") if (out / "checkpoints").exists() else None
         where = f"the last checkpoint is iteration {step}" if step is not None else "no checkpoint was written yet"
         print(f"mjxrl: interrupted; {where}. Continue with: mjxrl train --resume {out}", file=sys.stderr)
-        return 130
-    last = [r for r in result.metrics if r["iteration"] == result.metrics[-1]["iteration"]] if result.metrics else []
+        return EXIT_SIGTERM if getattr(exc, "signum", signal.SIGINT) == signal.SIGTERM else EXIT_SIGINT
+    _print_summary(result.metrics)
+    print(f"run written to {out}")
+    return EXIT_OK
+
+
+def _print_summary(metrics: list[dict]) -> None:
+    """The last chunk's line per seed: env steps, the mean return of the episodes that ended
+    in it (if any did) and the evaluation scores."""
+    import math
+
+    last = [r for r in metrics if r["iteration"] == metrics[-1]["iteration"]] if metrics else []
     for r in last:
-        scores = [f"episode return {r['episode_return']:.2f}"] if "episode_return" in r else []
+        ret = r.get("episode_return", math.nan)
+        scores = [f"episode return {ret:.2f}" if not math.isnan(ret) else "no episode ended in the last chunk"]
         scores += [f"{k} {r[k]:.3f}" for k in r if k.startswith("eval_") and not k.endswith("_std")]
         print(f"seed {int(r['seed'])}: env steps {int(r['env_steps']):,}, " + ", ".join(scores))
-    print(f"run written to {out}")
-    return 0
 
 
 def _cmd_eval(args) -> int:
@@ -240,7 +262,13 @@ def init_distributed() -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mjxrl`` command."""
-    parser = argparse.ArgumentParser(prog="mjxrl", description="Accelerator-native robot learning on MuJoCo MJX.")
+    parser = argparse.ArgumentParser(
+        prog="mjxrl",
+        description="Accelerator-native robot learning on MuJoCo MJX.",
+        epilog="exit codes: 0 done; 1 the run failed (disk full, damaged checkpoint); 2 bad input (unknown env or "
+        "key, bad value, a folder in use or holding another run); 130 / 143 stopped by Ctrl-C / SIGTERM after "
+        "checkpointing (continue with --resume)",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     _train_parser(sub)
     pe = sub.add_parser("eval", help="evaluate a trained run", description="Evaluate the latest checkpoint of a run.")
@@ -254,9 +282,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.command in ("train", "eval"):
             init_distributed()
         return {"train": _cmd_train, "eval": _cmd_eval, "list": _cmd_list, "demos": _cmd_demos}[args.command](args)
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+    except (ValueError, FileNotFoundError) as exc:  # what was asked for is wrong or missing
         print(f"mjxrl: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_USAGE
+    except (OSError, RuntimeError) as exc:  # a damaged checkpoint, a full disk, a failing expert
+        print(f"mjxrl: error: {exc}", file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

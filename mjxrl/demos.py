@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
+import sys
 import time
 from typing import Any
 
@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxrl import core, experts, rollout
+from mjxrl import core, experts, files, rollout
 
 FORMAT_VERSION = 1
 # initial goal distance below which an episode is trivial (achieved goal: gripper for
@@ -132,34 +132,74 @@ def _header(demos: Demos) -> dict[str, Any]:
     return {"format": FORMAT_VERSION, "env_id": demos.env_id, "episodes": len(demos), "shapes": shapes}
 
 
-def save(demos: Demos, path: str | pathlib.Path) -> pathlib.Path:
-    """Write ``demos`` to an ``.npz`` file (the folder is created)."""
+def save(demos: Demos, path: str | pathlib.Path, extra_header: dict[str, Any] | None = None) -> pathlib.Path:
+    """Write ``demos`` to an ``.npz`` file atomically (the folder is created); ``extra_header``
+    adds JSON fields to the header (e.g. the expert's version, for caches)."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f"start/{k}": v for k, v in demos.start.items()}
     arrays.update({f"obs/{k}": v for k, v in demos.obs.items()})
     arrays.update(actions=demos.actions, rewards=demos.rewards, success=demos.success)
-    arrays["header"] = np.frombuffer(json.dumps(_header(demos)).encode(), np.uint8)
-    with open(path, "wb") as f:  # np.savez would append .npz to other suffixes
-        np.savez_compressed(f, **arrays)
-    return path
+    header = {**(extra_header or {}), **_header(demos)}
+    arrays["header"] = np.frombuffer(json.dumps(header).encode(), np.uint8)
+    # np.savez would append .npz to other suffixes: write through a file object
+    return files.write_atomic(path, lambda f: np.savez_compressed(f, **arrays), binary=True)
+
+
+def _unreadable(path: pathlib.Path, why: str) -> ValueError:
+    return ValueError(f"{path} is not a readable mjxrl demos file ({why}); it may be truncated, overwritten or "
+                      f"another kind of file: write it again with `mjxrl demos collect ENV_ID --out {path}`")
+
+
+def read_header(path: str | pathlib.Path) -> dict[str, Any]:
+    """The JSON header of a demos file (raises like :func:`load`)."""
+    return _read(pathlib.Path(path), arrays=False)[0]
+
+
+def _read(path: pathlib.Path, arrays: bool = True) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    if not path.exists():
+        raise FileNotFoundError(f"no demos file at {path}; write one with `mjxrl demos collect ENV_ID --out {path}`")
+    try:
+        # never allow_pickle: a demos file holds plain arrays, and unpickling runs code
+        z = np.load(path, allow_pickle=False)
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise _unreadable(path, "a single array, not an .npz archive")
+        with z:
+            if "header" not in z.files:
+                raise _unreadable(path, "no header")
+            header = json.loads(bytes(z["header"]).decode())
+            data = {k: z[k] for k in z.files if k != "header"} if arrays else {}
+    except ValueError as exc:
+        if str(exc).startswith(str(path)):
+            raise
+        why = "not an .npz archive of plain arrays" if "pickle" in str(exc) else f"{type(exc).__name__}: {exc}"
+        raise _unreadable(path, why) from None
+    except Exception as exc:  # BadZipFile, EOFError, zlib.error, OSError, ...: a damaged file
+        raise _unreadable(path, f"{type(exc).__name__}: {exc}") from None
+    if not isinstance(header, dict) or not {"format", "env_id", "episodes", "shapes"} <= set(header):
+        raise _unreadable(path, "its header lacks format, env_id, episodes or shapes")
+    return header, data
 
 
 def load(path: str | pathlib.Path, env: core.Env | None = None, env_id: str | None = None) -> Demos:
     """Read a demos file; with ``env_id``/``env`` check that it belongs to that env and
-    that its shapes match the env's observations and actions."""
+    that its shapes match the env's observations and actions.
+
+    Raises:
+      FileNotFoundError: no file at ``path``.
+      ValueError: the file is damaged, not a demos file, of another format version or
+        env, or has the wrong shapes; the message names the path and the fix.
+    """
     path = pathlib.Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no demos file at {path}; write one with `mjxrl demos collect ENV_ID --out {path}`")
-    with np.load(path) as z:
-        if "header" not in z:
-            raise ValueError(f"{path} is not an mjxrl demos file (no header); write one with `mjxrl demos collect`")
-        header = json.loads(bytes(z["header"]).decode())
-        arrays = {k: z[k] for k in z.files if k != "header"}
+    header, arrays = _read(path)
     if header.get("format") != FORMAT_VERSION:
-        raise ValueError(f"{path}: demos format {header.get('format')} is not supported (this mjxrl reads {FORMAT_VERSION})")
+        raise ValueError(f"{path}: demos format {header.get('format')} is not supported (this mjxrl reads "
+                         f"{FORMAT_VERSION}); write it again with `mjxrl demos collect ENV_ID --out {path}`")
     if env_id is not None and header["env_id"] != env_id:
-        raise ValueError(f"{path} holds {header['env_id']} demos, not {env_id}")
+        raise ValueError(f"{path} holds {header['env_id']} demos, not {env_id}; pass a {env_id} demos file")
+    for name in ("actions", "rewards", "success"):
+        if name not in header["shapes"]:
+            raise _unreadable(path, f"no {name!r} array in its header")
     for name, shape in header["shapes"].items():
         if name not in arrays or list(arrays[name].shape[1:]) != shape or len(arrays[name]) != header["episodes"]:
             raise ValueError(f"{path}: array {name!r} is missing or has the wrong shape (header says (N={header['episodes']}, {shape}))")
@@ -195,23 +235,31 @@ def split(demos: Demos, test_fraction: float, seed: int) -> tuple[Demos, Demos]:
     return demos.select(np.sort(order[n_test:])), demos.select(np.sort(order[:n_test]))
 
 
-CACHE = pathlib.Path.home() / ".cache" / "mjxrl" / "demos"
+CACHE = experts.CACHE / "demos"
 
 
 def cached_split(env: core.Env, env_id: str, train: int, held_out: int, *, seed: int = 0,
                  cache: pathlib.Path | None = None, verbose: bool = True) -> tuple[Demos, Demos]:
     """``train`` and ``held_out`` successful, non-trivial expert episodes (the paper's
-    filter), collected once per (env, count, seed) and cached under ``cache`` (default
-    ``~/.cache/mjxrl/demos``), split reproducibly."""
+    filter), collected once per (env, count, seed, expert version) and cached under ``cache``
+    (default ``$MJXRL_CACHE/demos``, ``~/.cache/mjxrl/demos``), split reproducibly.
+
+    The expert's version (:func:`mjxrl.experts.version`: its code and the env's model) is in
+    the file's name and header, so a changed expert or model collects afresh; a damaged
+    cache file is reported and collected again."""
     n = train + held_out
-    path = (cache or CACHE) / f"{env_id}_{n}_seed{seed}.npz"
+    version = experts.version(env)
+    path = (cache or CACHE) / f"{env_id}_{n}_seed{seed}_{version}.npz"
+    data = None
     if path.exists():
-        data = load(path, env=env, env_id=env_id)
-    else:
+        try:
+            if read_header(path).get("expert_version") == version:
+                data = load(path, env=env, env_id=env_id)
+        except ValueError as exc:
+            print(f"mjxrl: {exc}; collecting the demonstrations again", file=sys.stderr, flush=True)
+    if data is None:
         if verbose:
             print(f"collecting {n} {env_id} demonstrations (cached at {path})", flush=True)
         data, _ = collect(env, env_id, n, filter_trivial=True, seed=seed, verbose=False)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        save(data, tmp)
-        os.replace(tmp, path)
+        save(data, path, extra_header={"expert_version": version, "seed": seed})
     return split(data, held_out / n, seed=seed)

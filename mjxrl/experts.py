@@ -49,7 +49,7 @@ import mujoco
 import numpy as np
 from flax import struct
 
-from mjxrl import core
+from mjxrl import core, files
 
 Policy = Callable[[core.Obs, jax.Array], jax.Array]
 
@@ -156,7 +156,8 @@ HAND_GAIN_DAMPING = 1e-3  # Levenberg-Marquardt damping of the error-to-targets 
 HAND_FEEDBACK = 2.0  # gain on the observed tip error (1000 episodes: 0 -> 0.882, 1 -> 0.904, 2 -> 0.910, 4 -> 0.914)
 HAND_MOVED = 1e-3  # a goal tip this far from its initial position marks the chosen finger
 HAND_TABLES_VERSION = 4  # part of the cache key: bump when the calibration changes
-HAND_CACHE = pathlib.Path(os.environ.get("MJXRL_CACHE", pathlib.Path.home() / ".cache" / "mjxrl"))
+CACHE = pathlib.Path(os.environ.get("MJXRL_CACHE", pathlib.Path.home() / ".cache" / "mjxrl"))
+HAND_CACHE = CACHE
 
 
 @struct.dataclass
@@ -229,17 +230,30 @@ def _model_digest(env) -> str:
     return h.hexdigest()[:16]
 
 
+def version(env) -> str:
+    """The scripted experts' version for ``env``: a digest of this module's code and of the
+    env's model, start and episode length; caches of expert data are keyed by it."""
+    import inspect
+    import sys
+
+    code = inspect.getsource(sys.modules[__name__]).encode()
+    return hashlib.sha256(code + _model_digest(env).encode()).hexdigest()[:12]
+
+
 def _hand_tables_cached(env) -> HandReachTables:
     """The calibration (about a minute on 2 cores) is cached on disk per exact model."""
     path = HAND_CACHE / f"hand_reach_expert_{_model_digest(env)}.npz"
+    names = {f.name for f in dataclasses.fields(HandReachTables)}
     if path.exists():
-        with np.load(path) as z:
-            return HandReachTables(**{k: jnp.asarray(z[k]) for k in z.files})
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if set(z.files) == names:
+                    return HandReachTables(**{k: jnp.asarray(z[k]) for k in z.files})
+        except Exception:  # a damaged cache file (e.g. from a killed process): calibrate again
+            pass
     tables = _hand_tables(env)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-    np.savez(tmp, **{f.name: np.asarray(getattr(tables, f.name)) for f in dataclasses.fields(tables)})
-    os.replace(tmp, path)
+    files.write_atomic(path, lambda f: np.savez(f, **{k: np.asarray(getattr(tables, k)) for k in names}), binary=True)
     return tables
 
 

@@ -7,6 +7,8 @@ import math
 import pathlib
 from typing import Any
 
+from mjxrl import files
+
 LEAD = ["seed", "iteration", "env_steps", "wall_s", "steps_per_s", "episode_return", "episode_length"]
 
 
@@ -14,7 +16,8 @@ class RunLogger:
     """Appends per-chunk rows to ``metrics.csv`` and TensorBoard under ``tb/``.
 
     On resume, rows after the restored iteration (written after the last checkpoint by
-    a run that was killed) are dropped so the CSV matches the restored state.
+    a run that was killed) are dropped so the CSV matches the restored state. The CSV is
+    rewritten whole and atomically (:mod:`mjxrl.files`) on every chunk.
     """
 
     def __init__(self, out: pathlib.Path, keep_until_iteration: int = 0):
@@ -41,18 +44,23 @@ class RunLogger:
         return [k for k in LEAD if k in keys] + sorted(k for k in keys if k not in LEAD)
 
     def _rewrite(self) -> None:
-        tmp = self.path.with_suffix(".csv.tmp")
-        with tmp.open("w", newline="") as f:
+        def write(f) -> None:
             w = csv.DictWriter(f, fieldnames=self._fields(), restval="")
             w.writeheader()
             w.writerows(self.rows)
-        tmp.replace(self.path)
+
+        files.write_atomic(self.path, write)
 
     def log(self, rows: list[dict[str, Any]]) -> None:
-        """Record one chunk's rows (one per seed)."""
+        """Record one chunk's rows (one per seed); on a failed write nothing is recorded."""
         # arrays (e.g. every sampled loss of a chunk) stay in memory, not in the CSV
+        n = len(self.rows)
         self.rows.extend({k: v for k, v in r.items() if isinstance(v, (int, float, str))} for r in rows)
-        self._rewrite()
+        try:
+            self._rewrite()
+        except files.WriteError:
+            del self.rows[n:]
+            raise
         if self._tb is not None:
             for r in rows:
                 step = int(r["env_steps"])
@@ -104,5 +112,7 @@ def plot_curve(csv_path: pathlib.Path, png_path: pathlib.Path, title: str = "") 
     if ax.lines:
         ax.legend()
     fig.tight_layout()
-    fig.savefig(png_path, dpi=100)
-    plt.close(fig)
+    try:
+        files.write_atomic(png_path, lambda f: fig.savefig(f, format="png", dpi=100), binary=True)
+    finally:
+        plt.close(fig)

@@ -68,7 +68,11 @@ def build(config: ExperimentConfig) -> Setup:
     program = registry.get(tc.algo).program(config.learner, env, tc, functools.partial(sharding.constraint, mesh))
     config = dataclasses.replace(config, learner=program.config)
     per_iter = program.source.steps_per_collect
-    total_iters = max(1, math.ceil(tc.total_steps / per_iter))
+    if tc.total_steps < per_iter:
+        raise ValueError(f"train.total_steps {tc.total_steps:,} is less than one iteration ({per_iter:,} env steps "
+                         f"per seed with these settings); pass --total-steps {per_iter:,} or more, or collect less "
+                         "per iteration (fewer envs or a shorter unroll)")
+    total_iters = math.ceil(tc.total_steps / per_iter)
     k = min(tc.iterations_per_chunk or program.iterations_per_chunk, total_iters)
     return Setup(config, env, program, k, per_iter, total_iters, mesh)
 
@@ -227,27 +231,48 @@ def train(
     holds a run is refused without ``resume``, unless ``overwrite`` moves it aside (to
     ``<out_dir>.old-<time>``). ``stop_after_chunks`` ends early (tests, interactive use); a
     later ``resume`` continues.
-    """
-    from mjxrl import logging as logs
 
+    The folder is locked while training (:func:`mjxrl.run_folder.lock`: a second process is
+    refused). SIGINT or SIGTERM stops after the chunk in flight and its checkpoint, raising
+    :class:`mjxrl.run_folder.Interrupted`. Every file is written atomically; a full disk is
+    a :class:`mjxrl.files.WriteError` or :class:`mjxrl.checkpoint.CheckpointError` that leaves
+    the previous checkpoint and ``metrics.csv`` intact.
+    """
     config = config or make_config()
     setup = build(config)
+    if out_dir is None:
+        if resume:
+            raise ValueError("resume needs out_dir (the run folder)")
+        return _train(setup, None, False, verbose, stop_after_chunks)
+    out = pathlib.Path(out_dir)
+    if resume and not (out / "checkpoints").is_dir():
+        raise checkpoint.CheckpointError(f"no checkpoint found in {out / 'checkpoints'}; pass the folder of a run "
+                                         "that has checkpointed, or train without resume")
+    with run_folder.lock(out):
+        if not resume:
+            run_folder.claim(out, overwrite)
+        return _train(setup, out, resume, verbose, stop_after_chunks)
+
+
+def _train(setup: Setup, out: pathlib.Path | None, resume: bool, verbose: bool,
+           stop_after_chunks: int | None) -> TrainResult:
+    from mjxrl import logging as logs
+
     tc = setup.config.train
-    out = pathlib.Path(out_dir) if out_dir is not None else None
     t_start = time.time()
     state = init_states(setup)
     start_iter = 0
     logger = None
     if out is not None:
         if resume:
-            state, start_iter = _restore_for_resume(setup, out, state)
-        else:
-            run_folder.claim(out, overwrite)
-        out.mkdir(parents=True, exist_ok=True)
+            state, start_iter = _restore_for_resume(setup, out, state, verbose)
+            if start_iter >= setup.total_iterations:
+                done = start_iter * setup.steps_per_iteration
+                print(f"mjxrl: the run in {out} is already complete ({done:,} env steps, total_steps "
+                      f"{tc.total_steps:,}); pass a larger --total-steps to train further", file=sys.stderr, flush=True)
+                return TrainResult(state, [], out, setup)
         checkpoint.write_json(out / "config.json", setup.config.to_json())  # once the run is known to start
         logger = logs.RunLogger(out, keep_until_iteration=start_iter if resume else 0)
-    elif resume:
-        raise ValueError("resume needs out_dir (the run folder)")
 
     chunk = compile_chunk(setup, tc.num_seeds, like=state)
     history: list[dict[str, Any]] = []
@@ -256,6 +281,10 @@ def train(
     chunks_done = 0
     t_loop = None
     if verbose:
+        planned = setup.total_iterations * setup.steps_per_iteration
+        if planned != tc.total_steps:
+            print(f"mjxrl: total_steps {tc.total_steps:,} rounded up to whole iterations: {planned:,} env steps per seed",
+                  file=sys.stderr, flush=True)
         print(
             f"mjxrl: {tc.env_id} | {tc.num_seeds} seed(s) x {tc.num_envs} envs | {setup.steps_per_iteration:,} "
             f"steps/iteration, {k} iterations/chunk | {setup.mesh.size} {jax.devices()[0].platform} device(s) | "
@@ -302,7 +331,7 @@ def train(
             if stop:
                 if logger is not None:
                     logger.close()
-                raise KeyboardInterrupt(f"interrupted after iteration {iteration}")
+                raise run_folder.Interrupted(stop, f"interrupted after iteration {iteration}")
             if stop_after_chunks is not None and chunks_done >= stop_after_chunks:
                 break
     if tc.eval_at_end and history and setup.program.evaluate is not None and not _has_eval(history[-1]):
@@ -369,25 +398,36 @@ def _progress(rows, iteration, setup: Setup, sps, t_loop, steady_from) -> None:
     )
 
 
-def _restore_for_resume(setup: Setup, out: pathlib.Path, like: TrainState) -> tuple[TrainState, int]:
-    """The latest checkpoint in ``out`` restored into ``like``'s structure; a checkpoint that does
-    not fit the requested config is an error naming every setting that differs from the saved one."""
+def _restore_for_resume(setup: Setup, out: pathlib.Path, like: TrainState,
+                        verbose: bool = True) -> tuple[TrainState, int]:
+    """The newest intact checkpoint in ``out`` restored into ``like``'s structure (damaged newer
+    ones are reported and moved aside, so their steps can be written again); a checkpoint that
+    does not fit the requested config is an error naming every setting that differs from the
+    saved one."""
     try:
-        state, meta = checkpoint.restore(out / "checkpoints", like)
+        state, meta = checkpoint.restore(out / "checkpoints", like, fallback=True)
     except checkpoint.CheckpointError as exc:
         saved = run_config.read_saved(out) if (out / "config.json").exists() else {}
         diff = run_config.differences(saved, setup.config.to_json()) if saved else []
         if diff:
-            raise checkpoint.CheckpointError(f"{exc}. The requested config differs from the run's: "
-                                             + "; ".join(diff)) from None
+            raise checkpoint.ConfigMismatchError(f"{exc}. The requested config differs from the run's: "
+                                                 + "; ".join(diff)) from None
         raise
+    for step, reason in meta.get("skipped", []):
+        where = checkpoint.move_aside(out / "checkpoints", step)
+        print(f"mjxrl: {reason.split(';')[0]}; moved it to {where} and resuming from checkpoint {meta['iteration']}",
+              file=sys.stderr, flush=True)
     return place(setup, state), int(meta["iteration"])
 
 
 def load_run(run_dir: str | pathlib.Path) -> tuple[Setup, TrainState]:
-    """Rebuild a run's setup from ``config.json`` and restore its latest checkpoint."""
+    """Rebuild a run's setup from ``config.json`` and restore its newest intact checkpoint
+    (a damaged newer one is reported on stderr and skipped)."""
     run_dir = pathlib.Path(run_dir)
     config = ExperimentConfig.from_json(run_config.read_saved(run_dir))
     setup = build(config)
-    state, _ = checkpoint.restore(run_dir / "checkpoints", init_states(setup))
+    state, meta = checkpoint.restore(run_dir / "checkpoints", init_states(setup), fallback=True)
+    for step, reason in meta.get("skipped", []):
+        print(f"mjxrl: {reason.split(';')[0]}; using checkpoint {meta['iteration']} instead", file=sys.stderr,
+              flush=True)
     return setup, place(setup, state)

@@ -24,16 +24,22 @@ per-simulation model fields of the batch (``mj_setConst`` is rerun when needed).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import importlib.util
+import io
 from typing import Any, Literal, Mapping
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+# mujoco.mjx prints "Failed to import warp" to stdout when MJX-Warp is not installed (the
+# usual case; impl="warp" reports it clearly): keep it off the user's terminal
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
 
 from mjxrl import native
 

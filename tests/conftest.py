@@ -33,3 +33,13 @@ SMALL_TRAIN = {
     "total_steps": 640,
     "eval_at_end": False,
 }
+
+
+def small_run_args(out, *extra) -> list[str]:
+    """``mjxrl train`` arguments for a tiny PointMassEasy run into ``out`` (SMALL_* settings:
+    640 steps = 4 iterations of 160 = 2 chunks, one checkpoint each); ``extra`` appended."""
+    sets = [f"env.{k}={v}" for k, v in SMALL_ENV.items()]
+    sets += [f"ppo.{k}={list(v) if isinstance(v, tuple) else v}" for k, v in SMALL_PPO.items()]
+    sets += [f"train.iterations_per_chunk={SMALL_TRAIN['iterations_per_chunk']}", "train.eval_at_end=false"]
+    args = ["train", "PointMassEasy", "--num-envs", "8", "--total-steps", "640", "--out", str(out)]
+    return args + sum((["--set", s] for s in sets), []) + ["--quiet", "--compile-cache", "none", *extra]

@@ -3,17 +3,12 @@
 from __future__ import annotations
 
 import csv
-import json
-import signal
-import subprocess
-import sys
-import time
 
 import pytest
 
-from mjxrl import checkpoint, cli
+from mjxrl import cli
 
-from conftest import SMALL_ENV, SMALL_PPO, SMALL_TRAIN
+from conftest import SMALL_ENV, SMALL_PPO, SMALL_TRAIN, small_run_args as _small_run
 
 
 def test_list_prints_registered_envs(capsys):
@@ -75,14 +70,6 @@ def test_compile_cache_flag(tmp_path, monkeypatch):
         jax.config.update("jax_compilation_cache_dir", before)
 
 
-def _small_run(out, *extra):
-    sets = [f"env.{k}={v}" for k, v in SMALL_ENV.items()]
-    sets += [f"ppo.{k}={list(v) if isinstance(v, tuple) else v}" for k, v in SMALL_PPO.items()]
-    sets += [f"train.iterations_per_chunk={SMALL_TRAIN['iterations_per_chunk']}", "train.eval_at_end=false"]
-    args = ["train", "PointMassEasy", "--num-envs", "8", "--total-steps", "640", "--out", str(out)]
-    return args + sum((["--set", s] for s in sets), []) + ["--quiet", "--compile-cache", "none", *extra]
-
-
 def test_existing_run_folder_is_refused_unless_resumed_or_overwritten(tmp_path, capsys):
     out = tmp_path / "run"
     assert cli.main(_small_run(out)) == 0
@@ -125,32 +112,10 @@ def test_broken_config_json_is_one_clear_line(tmp_path, text, message, capsys):
     assert str(tmp_path / "config.json") in err and message in err and "Traceback" not in err
 
 
-def test_ctrl_c_says_how_to_resume(tmp_path):
-    out = tmp_path / "run"
-    args = _small_run(out)
-    args[args.index("--total-steps") + 1] = str(640 * 500)
-    code = "import sys; from mjxrl.cli import main; sys.exit(main(sys.argv[1:]))"
-    proc = subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
-    deadline = time.time() + 240
-    while checkpoint.latest_step(out / "checkpoints") is None and proc.poll() is None:
-        assert time.time() < deadline, "no checkpoint within 240 s"
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err[-2000:]
-    assert f"Continue with: mjxrl train --resume {out}" in err and "Traceback" not in err, err[-2000:]
-    # the chunk in flight finished and was checkpointed: the latest checkpoint has every logged row
-    step = checkpoint.latest_step(out / "checkpoints")
-    assert f"the last checkpoint is iteration {step}" in err
-    rows = list(csv.DictReader((out / "metrics.csv").open()))
-    assert int(float(rows[-1]["iteration"])) == step and json.loads((out / "config.json").read_text())["train"]["num_envs"] == 8
-
-
 def test_out_that_is_a_file_and_resume_with_another_out_are_refused(tmp_path, capsys):
     target = tmp_path / "afile"
     target.write_text("not a folder")
     assert cli.main(_small_run(target)) == 2
     assert f"--out {target} is a file, not a folder" in capsys.readouterr().err
-    with pytest.raises(SystemExit, match="drop --out"):
-        cli.main(["train", "--resume", str(tmp_path / "a"), "--out", str(tmp_path / "b")])
+    assert cli.main(["train", "--resume", str(tmp_path / "a"), "--out", str(tmp_path / "b")]) == 2
+    assert "drop --out" in capsys.readouterr().err

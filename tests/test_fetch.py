@@ -213,13 +213,46 @@ def test_demos_round_trip_and_errors(tmp_path, envs, reach_demos):
         demos.load(tmp_path / "missing.npz")
     bad = tmp_path / "bad.npz"
     np.savez(bad, actions=np.zeros((2, 50, 4)))
-    with pytest.raises(ValueError, match="not an mjxrl demos file"):
+    with pytest.raises(ValueError, match="not a readable mjxrl demos file"):
         demos.load(bad)
     train, test = demos.split(data, 0.25, seed=1)
     train2, test2 = demos.split(data, 0.25, seed=1)
     assert len(test) == 3 and len(train) == 9
     np.testing.assert_array_equal(test.actions, test2.actions)
     assert not set(map(bytes, train.actions)) & set(map(bytes, test.actions))
+
+
+@pytest.mark.parametrize("damage", ["empty", "truncated", "random", "text", "pickle"])
+def test_damaged_demos_file_is_one_clear_error(tmp_path, reach_demos, damage):
+    import pickle
+
+    path = demos.save(reach_demos[0], tmp_path / "reach.npz")
+    good = path.read_bytes()
+    path.write_bytes({"empty": b"", "truncated": good[: len(good) // 2], "random": np.random.default_rng(0).bytes(4096),
+                      "text": b"not demos", "pickle": pickle.dumps({"actions": [1, 2]})}[damage])
+    with pytest.raises(ValueError) as exc:
+        demos.load(path, env_id="FetchReach")
+    message = str(exc.value)
+    assert str(path) in message and "mjxrl demos collect" in message and "allow_pickle" not in message, message
+
+
+def test_demo_cache_is_keyed_by_expert_version_and_rewritten_when_damaged(tmp_path, monkeypatch, envs, reach_demos,
+                                                                         capsys):
+    env, data = envs["FetchReach"], reach_demos[0]
+    calls = []
+    monkeypatch.setattr(demos, "collect", lambda *a, **k: (calls.append(a[2]) or data.select(np.arange(a[2])), {}))
+    train, held_out = demos.cached_split(env, "FetchReach", 6, 4, cache=tmp_path, verbose=False)
+    assert calls == [10] and len(train) == 6 and len(held_out) == 4
+    (path,) = tmp_path.glob("*.npz")
+    version = experts.version(env)
+    assert path.name == f"FetchReach_10_seed0_{version}.npz" and demos.read_header(path)["expert_version"] == version
+    demos.cached_split(env, "FetchReach", 6, 4, cache=tmp_path, verbose=False)
+    assert calls == [10], "the cache is reused"
+    path.write_bytes(path.read_bytes()[:100])  # e.g. a killed writer of an older mjxrl
+    again, _ = demos.cached_split(env, "FetchReach", 6, 4, cache=tmp_path, verbose=False)
+    assert calls == [10, 10] and "collecting the demonstrations again" in capsys.readouterr().err
+    np.testing.assert_array_equal(again.actions, train.actions)
+    assert not [p for p in tmp_path.iterdir() if p != path], "written atomically: no temporary files left"
 
 
 def test_cli_demos_collect(tmp_path, capsys):

@@ -54,12 +54,13 @@ def test_vmapped_seeds_match_separate_runs():
 def test_corrupt_checkpoint_gives_clear_error(tmp_path):
     cfg = _config()
     loops.train(cfg, out_dir=tmp_path, verbose=False)
-    step_dir = tmp_path / "checkpoints" / str(checkpoint.latest_step(tmp_path / "checkpoints"))
-    files = [p for p in step_dir.rglob("*") if p.is_file() and p.stat().st_size > 64 and "meta" not in str(p)]
-    assert files
-    for p in files:
+    steps = checkpoint.all_steps(tmp_path / "checkpoints")
+    files = [p for s in steps for p in (tmp_path / "checkpoints" / str(s)).rglob("*")
+             if p.is_file() and p.stat().st_size > 64 and "meta" not in str(p)]
+    assert len(steps) == 2 and files
+    for p in files:  # every checkpoint truncated: nothing to fall back to
         p.write_bytes(p.read_bytes()[: p.stat().st_size // 3])
-    with pytest.raises(checkpoint.CheckpointError, match="corrupt, truncated"):
+    with pytest.raises(checkpoint.CheckpointError, match="every checkpoint in .* is damaged .*corrupt, truncated"):
         loops.train(cfg, out_dir=tmp_path, resume=True, verbose=False)
 
 
