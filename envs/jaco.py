@@ -658,7 +658,6 @@ def scripted_grasp(env: JacoEnv, state: core.EnvState, block: int = 0, lift: flo
     above = pos[block] + jnp.array([0.0, 0.0, 0.1])
     target = jnp.where(t < phases[0], above, pos[block])
     target = jnp.where(t >= phases[2], pos[block].at[2].set(state.task.start.block_half[block] + lift), target)
-    target = jnp.where(t >= phases[2], jnp.where(t == phases[2], grip, target), target)
     cur = data.site_xmat[env._tcp].reshape(3, 3)
     want = jnp.asarray(_quat_mat(DOWN_QUAT))
     err_r = 0.5 * sum(jnp.cross(cur[:, i], want[:, i]) for i in range(3))
