@@ -60,6 +60,8 @@ def build(config: ExperimentConfig) -> Setup:
     env = core.make(tc.env_id, **config.env)
     if tc.action_repeat > 1:
         env = wrappers.ActionRepeat(env, tc.action_repeat)
+    if tc.sim_to_real.enabled:  # outermost: rates count and actions drop per agent step
+        env = wrappers.SimToReal(env, tc.sim_to_real)
     # Native physics is one host callback over the whole batch, which XLA runs on the
     # first device (gathering the batch there), so "every device" means one for it; an
     # explicit count still works (the policy and the update are sharded; tests use it).

@@ -10,7 +10,7 @@ import pathlib
 from typing import Any
 
 from mjxrl import config as config_lib
-from mjxrl import core, registry
+from mjxrl import core, registry, wrappers
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,6 +24,7 @@ class TrainConfig:
     seed: int = 0
     num_seeds: int = 1
     action_repeat: int = 1
+    sim_to_real: wrappers.SimToRealConfig = wrappers.SimToRealConfig()  # sensor rates, noise, action dropping
     iterations_per_chunk: int = 0  # 0: the program's default (PPO: about one episode per chunk)
     reset_pool: int = 0  # > 0: episodes restart from one of this many start states per env (wrappers.VecEnv)
     checkpoint_every_chunks: int = 1

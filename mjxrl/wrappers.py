@@ -1,4 +1,5 @@
-"""Wrappers: action repeat and camera pixels on one env; vmap + auto-reset + episode statistics on a batch.
+"""Wrappers: action repeat, camera pixels and sim-to-real corruption on one env; vmap + auto-reset + episode
+statistics on a batch.
 
 Auto-reset keeps the pre-reset observation in ``final_obs`` so that truncated steps
 bootstrap from the true next state. Resets are real resets (fresh keys), computed only
@@ -12,11 +13,15 @@ reward, and counted in ``stats.nan_reset`` instead of poisoning the batch.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import json
+import math
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from mjxrl import core, physics, render
@@ -40,6 +45,10 @@ class Wrapper(core.Env):
     @property
     def episode_length(self) -> int:
         return self.env.episode_length
+
+    @property
+    def dt(self) -> float:  # the wrapped env's agent step (ActionRepeat lengthens it), not the physics'
+        return self.env.dt
 
     def reset(self, key: jax.Array) -> core.EnvState:
         return self.env.reset(key)
@@ -284,3 +293,243 @@ class VecEnv:
             done_metrics=jax.tree.map(lambda m: jnp.where(done, m, 0.0), stepped.metrics),
             nan_reset=bad,
         )
+
+
+@dataclasses.dataclass(frozen=True)
+class SimToRealConfig:
+    """Sensor rates, observation noise and action dropping (Zhu et al. 2018, appendix B); all off by default.
+
+    Attributes:
+      rates: observation key -> sensor rate in Hz. The key is refreshed every
+        ``round(1 / (rate * dt))`` agent steps (``dt``: the wrapped env's agent step) and
+        holds its last value in between; a key that is not listed is fresh every step.
+        The paper: ``{"pixels": 5.0, "state": 10.0}`` at a 20 Hz controller.
+      noise_std: observation key -> std of Gaussian noise added to that (float) key on
+        every refresh (the paper: 0.01 on proprioception). Unlisted keys stay clean.
+      pixel_noise: n > 0 adds independent integers uniform in ``[-n, n]`` to every value of
+        the ``pixel_keys`` (uint8 images), clipped to ``[0, 255]`` (the paper: 5).
+      pixel_keys: the uint8 keys ``pixel_noise`` applies to.
+      action_drop: probability that an agent action is dropped and the last executed
+        action is executed again (the paper: 0.5 while fine-tuning).
+
+    ``rates`` and ``noise_std`` also take a string (``"pixels:5,state:10"`` or JSON), so
+    ``--set train.sim_to_real.rates=pixels:5,state:10`` works from the command line.
+    """
+
+    rates: dict[str, float] = dataclasses.field(default_factory=dict)
+    noise_std: dict[str, float] = dataclasses.field(default_factory=dict)
+    pixel_noise: int = 0
+    pixel_keys: tuple[str, ...] = ("pixels",)
+    action_drop: float = 0.0
+
+    def __post_init__(self):
+        for name in ("rates", "noise_std"):
+            object.__setattr__(self, name, _key_floats(getattr(self, name), f"sim_to_real.{name}"))
+        keys = self.pixel_keys
+        object.__setattr__(self, "pixel_keys", (keys,) if isinstance(keys, str) else tuple(keys))
+
+    def __hash__(self):  # the dict fields are unhashable; configs hash by value
+        return hash((tuple(sorted(self.rates.items())), tuple(sorted(self.noise_std.items())), self.pixel_noise,
+                     self.pixel_keys, self.action_drop))
+
+    @property
+    def enabled(self) -> bool:
+        """Whether any corruption is on (an all-off config leaves the env untouched)."""
+        return bool(self.rates or any(self.noise_std.values()) or self.pixel_noise or self.action_drop)
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` on a value that cannot work (:class:`SimToReal` checks the key names)."""
+        for key, rate in self.rates.items():
+            if not rate > 0:
+                raise ValueError(f"sim_to_real.rates[{key!r}] must be > 0 Hz, got {rate} "
+                                 "(leave the key out to read it every step)")
+        for key, std in self.noise_std.items():
+            if not std >= 0:
+                raise ValueError(f"sim_to_real.noise_std[{key!r}] must be >= 0, got {std}")
+        if not 0 <= self.pixel_noise <= 255:
+            raise ValueError(f"sim_to_real.pixel_noise must be in [0, 255], got {self.pixel_noise}")
+        if not 0.0 <= self.action_drop < 1.0:
+            raise ValueError(f"sim_to_real.action_drop must be in [0, 1), got {self.action_drop}")
+
+
+def _key_floats(value: Any, name: str) -> dict[str, float]:
+    """A ``{key: float}`` dict from a dict, JSON, or ``"a:1,b:2"``."""
+    if isinstance(value, str):
+        text = value.strip()
+        try:
+            value = json.loads(text) if text.startswith("{") else dict(
+                (k.strip(), v) for k, _, v in (p.partition(":") for p in text.split(",") if p.strip()))
+        except json.JSONDecodeError:
+            value = None
+    if not isinstance(value, dict):
+        raise ValueError(f"bad value for {name}: expected key:value pairs like pixels:5,state:10, got {value!r}")
+    try:
+        return {str(k): float(v) for k, v in value.items()}
+    except (TypeError, ValueError):
+        raise ValueError(f"bad value for {name}: every value must be a number, got {value!r}") from None
+
+
+@struct.dataclass
+class SimToRealTask:
+    """An episode's task fields plus what :class:`SimToReal` carries between steps.
+
+    Attributes:
+      inner: the wrapped env's task fields.
+      clean_obs: the wrapped env's own (uncorrupted) values of the corrupted keys, handed
+        back to it on the next step (e.g. :class:`Pixels` builds its frame stack from them).
+      last_action: the action executed on the previous step (float[action_size]).
+      steps: agent steps taken in this episode (int32), the phase of every sensor rate.
+    """
+
+    inner: Any
+    clean_obs: dict[str, jax.Array]
+    last_action: jax.Array
+    steps: jax.Array
+
+    def __getattr__(self, name):  # ``state.task.goal`` keeps working under the wrapper
+        if name in ("inner", "clean_obs", "last_action", "steps"):
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+
+_SIM_TO_REAL_SALT = 0x73326F72  # + step: folds the noise stream out of the env's key, leaving the env's own draws alone
+
+
+class SimToReal(Wrapper):
+    """Sample-and-hold sensor rates, Gaussian and pixel noise, action dropping: one wrapper for every env.
+
+    One wrapper rather than three, because the pieces share their state (the step counter
+    is the phase of the rates and indexes the noise stream; the held value of a key is its
+    last noisy reading) and their order matters: a reading is corrupted once, when its
+    sensor samples it, and then held, as a real sensor does.
+
+    Per agent step, with ``cfg`` a :class:`SimToRealConfig`:
+      * action: with probability ``cfg.action_drop`` the last executed action is executed
+        instead of the new one; the first action of an episode is always executed (there is
+        no earlier one, and no action is neutral for every actuator).
+      * observations: a key in ``cfg.rates`` is read when ``steps % period == 0`` (``steps``
+        counts agent steps since the episode started, so the reset's observation and every
+        ``period``-th one after it are fresh) and otherwise keeps the value the policy saw
+        last. A reading gets ``N(0, noise_std[key]^2)`` (float keys) or integers uniform in
+        ``[-pixel_noise, pixel_noise]`` clipped to ``[0, 255]`` (``pixel_keys``, dtype kept).
+
+    Only the observation is corrupted: physics, ``reward``, ``metrics``, ``terminated`` and
+    every key not configured (e.g. ``state`` read by a value function, ``privileged``) are
+    the wrapped env's own. :class:`VecEnv`'s ``final_obs`` is the corrupted observation of the
+    last step, the same kind of input the value function sees on every other step.
+
+    State: the held values are the incoming ``state.obs`` itself (no copy); the wrapped
+    env's clean values of the corrupted keys, the last executed action and the step counter
+    live in ``state.task`` (:class:`SimToRealTask`, the way :class:`Pixels` keeps its
+    appearance), so they are arrays that ``jit``, ``vmap``, checkpoints and VecEnv's
+    auto-reset (a reset goes through :meth:`reset`, which restarts them) handle like any
+    other state. Randomness: per step, a key folded from ``state.key`` and the step counter;
+    ``state.key`` itself is never advanced, so the env's trajectory and resets are those of
+    the unwrapped env, and the same seed gives the same noise.
+
+    Place it outermost (directly inside :class:`VecEnv`, outside :class:`ActionRepeat` and
+    :class:`Pixels`): rates count and actions drop per agent step, and the held values must
+    be the observations it returned. With ``Pixels(frame_stack > 1)`` a rate holds and the
+    noise redraws the whole stack. An all-off config returns the wrapped env's states
+    unchanged (bit for bit, same structure).
+
+    Args:
+      env: the env to corrupt.
+      config: what to corrupt; key names are checked against ``env``'s observations.
+    """
+
+    def __init__(self, env: core.Env, config: SimToRealConfig = SimToRealConfig()):
+        super().__init__(env)
+        config.validate()
+        self.sim_config = config
+        spec = jax.eval_shape(env.reset, jax.random.key(0)).obs
+        valid = ", ".join(sorted(spec))
+        for what, keys in (("rates", config.rates), ("noise_std", config.noise_std),
+                           ("pixel_keys", config.pixel_keys if config.pixel_noise else ())):
+            for key in keys:
+                if key not in spec:
+                    raise ValueError(f"sim_to_real.{what}: the env has no observation {key!r}; valid: {valid}")
+        for key, std in config.noise_std.items():
+            if std and not jnp.issubdtype(spec[key].dtype, jnp.floating):
+                raise ValueError(f"sim_to_real.noise_std[{key!r}]: {key!r} is {spec[key].dtype}, not float "
+                                 "(integer images take pixel_noise)")
+        if config.pixel_noise:
+            for key in config.pixel_keys:
+                if spec[key].dtype != jnp.uint8:
+                    raise ValueError(f"sim_to_real.pixel_keys: {key!r} is {spec[key].dtype}, not uint8")
+        control_hz = 1.0 / self.dt
+        self.periods: dict[str, int] = {}
+        for key, rate in config.rates.items():
+            if rate > control_hz * (1 + 1e-6):
+                raise ValueError(f"sim_to_real.rates[{key!r}] = {rate} Hz is faster than the control rate "
+                                 f"{control_hz:g} Hz; use at most {control_hz:g}")
+            self.periods[key] = max(1, round(control_hz / rate))
+        self.noise_std = {k: v for k, v in config.noise_std.items() if v}
+        self.pixel_keys = config.pixel_keys if config.pixel_noise else ()
+        self.keys = tuple(sorted(set(self.periods) | set(self.noise_std) | set(self.pixel_keys)))
+        self._sizes = {k: math.prod(spec[k].shape) for k in self.keys if k in self.noise_std or k in self.pixel_keys}
+        # uniforms per step (the drop draw, then one per noisy value), rounded up to a multiple
+        # of 32 when there is noise: XLA:CPU compiles threefry draws of a few values slowly
+        used = 1 + sum(self._sizes.values())
+        self._num_uniforms = used if used == 1 else -(-used // 32) * 32
+
+    def _uniforms(self, state_key: jax.Array, steps: jax.Array) -> jax.Array:
+        """Step ``steps``'s uniform [0, 1) numbers: the drop draw, then one per noisy value.
+
+        One draw from one fold of the env's key per step: each threefry call is compiled
+        code of its own, and XLA:CPU compiles them slowly.
+        """
+        key = jax.random.fold_in(state_key, _SIM_TO_REAL_SALT + steps)
+        return jax.random.uniform(key, (self._num_uniforms,))
+
+    def _read(self, obs: core.Obs, u: jax.Array) -> core.Obs:
+        """Noisy readings of the corrupted keys of ``obs`` from ``u`` (uniforms, ``u[0]`` unused)."""
+        out, at = {}, 1
+        for name in self.keys:
+            x = obs[name]
+            if name in self._sizes:
+                ux = u[at:at + self._sizes[name]].reshape((-1,) + x.shape)
+                at += self._sizes[name]
+            if name in self.noise_std:
+                # as jax.random.normal: the inverse error function of a uniform on (-1, 1)
+                v = jnp.maximum(2.0 * ux[0] - 1.0, np.nextafter(np.float32(-1.0), np.float32(0.0)))
+                x = x + (self.noise_std[name] * np.sqrt(2.0) * jax.lax.erf_inv(v)).astype(x.dtype)
+            elif name in self.pixel_keys:
+                n = self.sim_config.pixel_noise
+                noise = jnp.minimum(jnp.floor(ux[0] * (2 * n + 1)), 2 * n).astype(jnp.int32) - n  # each of [-n, n]
+                x = jnp.clip(x.astype(jnp.int32) + noise, 0, 255).astype(x.dtype)
+            out[name] = x
+        return out
+
+    def reset(self, key: jax.Array) -> core.EnvState:
+        state = self.env.reset(key)
+        if not self.sim_config.enabled:
+            return state
+        steps = jnp.zeros((), jnp.int32)
+        read = self._read(state.obs, self._uniforms(state.key, steps))
+        task = SimToRealTask(state.task, {k: state.obs[k] for k in self.keys},
+                             jnp.zeros((self.action_size,), jnp.float32), steps)
+        return state.replace(obs=dict(state.obs, **read), task=task)
+
+    def step(self, state: core.EnvState, action: jax.Array) -> core.EnvState:
+        if not self.sim_config.enabled:
+            return self.env.step(state, action)
+        task = state.task
+        steps = task.steps + 1
+        u = self._uniforms(state.key, steps)
+        action = jnp.asarray(action, jnp.float32)
+        if self.sim_config.action_drop:
+            drop = (u[0] < self.sim_config.action_drop) & (task.steps > 0)
+            action = jnp.where(drop, task.last_action, action)
+        inner = state.replace(obs=dict(state.obs, **task.clean_obs), task=task.inner)
+        new = self.env.step(inner, action)
+        read = self._read(new.obs, u)
+        obs = dict(new.obs)
+        for name in self.keys:
+            if name in self.periods:
+                fresh = steps % self.periods[name] == 0
+                obs[name] = jnp.where(fresh, read[name], state.obs[name])
+            else:
+                obs[name] = read[name]
+        clean = {k: new.obs[k] for k in self.keys}
+        return new.replace(obs=obs, task=SimToRealTask(new.task, clean, action, steps))
