@@ -156,14 +156,21 @@ def test_observation_layout(clear):
         assert rng[0] <= r.min() < r.max() <= rng[1], name
 
 
-def test_pixels(clear):
+def test_pixels_layout():
+    env = mjxrl.make("JacoLift", impl="native", randomise=True)
+    shapes = jax.eval_shape(env.reset, jax.random.key(0)).obs
+    assert shapes["pixels"].shape == (64, 64, 3) and shapes["pixels"].dtype == jnp.uint8
+    assert {"proprio", "state", "object", "aux_target"} <= set(shapes)
+
+
+@pytest.mark.slow  # compiling the ray caster over the arm's meshes takes most of a minute on 2 CPU cores
+def test_pixels_render_randomised_episodes():
     _mjx()
     env = mjxrl.make("JacoLift", impl="native", randomise=True)
-    state = jax.jit(env.reset)(jax.random.key(0))
-    px = state.obs["pixels"]
+    reset = jax.jit(env.reset)
+    px = reset(jax.random.key(0)).obs["pixels"]
     assert px.shape == (64, 64, 3) and px.dtype == jnp.uint8 and int(px.max()) > int(px.min())
-    other = jax.jit(env.reset)(jax.random.key(1))
-    assert np.any(np.asarray(other.obs["pixels"]) != np.asarray(px)), "appearance and poses differ by episode"
+    assert np.any(np.asarray(reset(jax.random.key(1)).obs["pixels"]) != np.asarray(px)), "episodes look different"
 
 
 def test_exact_replay(lift):
