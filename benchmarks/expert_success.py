@@ -3,6 +3,12 @@
 Usage::
 
     python -m benchmarks.expert_success --episodes 1000 --out benchmarks/results/cpu_expert_success.json
+    python -m benchmarks.expert_success --env-ids JacoLift,JacoStack,JacoClear --episodes 100 \
+        --out benchmarks/results/cpu_expert_success_jaco.json
+
+Envs with staged rewards (Jaco) also report the mean highest stage reached
+(``mean_max_stage``; success is the final stage at the last step). Envs with pixel
+observations run without them (state only) unless ``--set pixels=true``.
 """
 
 from __future__ import annotations
@@ -12,11 +18,14 @@ import json
 import sys
 import time
 
+import dataclasses
+
 import jax
+import numpy as np
 
 import mjxrl
 from benchmarks.train_throughput import _write, device_name, versions
-from mjxrl import experts
+from mjxrl import demos, experts
 
 
 def _parse_override(kv: str) -> tuple[str, object]:
@@ -39,15 +48,25 @@ def main(argv: list[str] | None = None) -> None:
     overrides = dict(_parse_override(kv) for kv in args.set)
     base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.expert_success"] + sys.argv[1:])}
     rows = []
-    print(f"{'env':>18} {'episodes':>9} {'success':>8} {'seconds':>8}")
+    print(f"{'env':>18} {'episodes':>9} {'success':>8} {'max stage':>9} {'seconds':>8}")
     for env_id in args.env_ids.split(","):
-        env = mjxrl.make(env_id, **overrides)
+        fields = {f.name for f in dataclasses.fields(mjxrl.env_config(env_id))}
+        env_overrides = {**({"pixels": False} if "pixels" in fields else {}), **overrides}
+        env = mjxrl.make(env_id, **env_overrides)
         t = time.perf_counter()
-        rate = experts.evaluate(env, experts.get(env_id, env), jax.random.PRNGKey(args.seed), args.episodes)
-        row = dict(base, env_id=env_id, impl=env.physics.impl, episodes=args.episodes, seed=args.seed, overrides=overrides,
-                   success_rate=rate, seconds=time.perf_counter() - t)
+        policy, key = experts.get(env_id, env), jax.random.PRNGKey(args.seed)
+        *_, metrics = jax.device_get(jax.jit(lambda k: demos.expert_rollouts(env, policy, k, args.episodes))(key))
+        rate = float(np.mean(metrics["success"][:, -1]))
+        row = dict(base, env_id=env_id, impl=env.physics.impl, episodes=args.episodes, seed=args.seed,
+                   overrides=env_overrides, success_rate=rate, seconds=time.perf_counter() - t)
+        stage = ""
+        if "max_stage" in metrics:
+            final = metrics["max_stage"][:, -1]
+            row.update(mean_max_stage=float(np.mean(final)), final_stage=int(env.task.stages - 1),
+                       max_stage_counts=np.bincount(final.astype(int), minlength=env.task.stages).tolist())
+            stage = f"{row['mean_max_stage']:.2f}"
         rows.append(row)
-        print(f"{env_id:>18} {args.episodes:>9} {rate:>8.3f} {row['seconds']:>8.1f}", flush=True)
+        print(f"{env_id:>18} {args.episodes:>9} {rate:>8.3f} {stage:>9} {row['seconds']:>8.1f}", flush=True)
         _write(args.out, rows)
     print(f"wrote {args.out}")
 

@@ -197,7 +197,8 @@ def _demos_parser(sub) -> None:
         description="Run ENV_ID's scripted expert vectorised until --episodes successful episodes are kept; "
         "each stores its start state, observations, actions, rewards and success.",
     )
-    c.add_argument("env_id", help="env with a scripted expert (FetchReach, FetchPush, FetchPickAndPlace, FetchSlide, HandReach)")
+    c.add_argument("env_id", help="env with a scripted expert (FetchReach, FetchPush, FetchPickAndPlace, FetchSlide, HandReach, "
+                   "JacoLift, JacoStack, JacoClear)")
     c.add_argument("--episodes", type=int, default=1000, help="episodes to keep")
     c.add_argument("--filter-trivial", action="store_true", help="drop episodes whose goal starts near the achieved goal (paper's filter; Fetch only)")
     c.add_argument("--out", default=None, help="output .npz (default: demos/ENV_ID.npz)")
@@ -205,13 +206,17 @@ def _demos_parser(sub) -> None:
     c.add_argument("--batch", type=int, default=1000, help="episodes run in parallel per round")
     c.add_argument("--impl", default="auto", choices=("auto", "jax", "native", "warp"), help="physics backend")
     c.add_argument("--threads", type=int, default=0, help="native physics threads (0: every available core)")
+    c.add_argument("--pixels", action="store_true", help="keep pixel observations (envs that render, e.g. Jaco; off: state only)")
 
 
 def _cmd_demos(args) -> int:
     import mjxrl
     from mjxrl import demos
 
-    env = mjxrl.make(args.env_id, impl=args.impl, threads=args.threads)
+    import dataclasses
+
+    renders = "pixels" in {f.name for f in dataclasses.fields(mjxrl.env_config(args.env_id))}
+    env = mjxrl.make(args.env_id, impl=args.impl, threads=args.threads, **({"pixels": args.pixels} if renders else {}))
     out = pathlib.Path(args.out or f"demos/{args.env_id}.npz")
     t = time.perf_counter()
     print(f"collecting {args.episodes:,} {args.env_id} demos (filter trivial: {args.filter_trivial}, impl {env.physics.impl})")

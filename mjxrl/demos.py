@@ -1,9 +1,13 @@
 """Demonstration datasets: scripted-expert episodes with their recorded starts.
 
-An episode stores its start (``EpisodeStart``: qpos, qvel, goal; reset to it with
-``env.reset_to`` to replay it exactly), the observations (reset observation first:
-``T + 1`` entries), the actions, rewards and success. Files are ``.npz`` with a JSON
-header naming the env and the array shapes, checked on load.
+An episode stores its start (the env's start pytree: ``EpisodeStart`` qpos, qvel, goal
+for the goal envs; ``JacoStart`` qpos, qvel, block sizes and, when randomised, the
+physics and appearance draws; reset to it with ``env.reset_to`` to replay it exactly),
+the observations (reset observation first: ``T + 1`` entries), the actions, rewards,
+per-step metrics (e.g. the Jaco tasks' ``stage``; absent in older files) and success.
+The start's leaves are stored flat under their pytree paths (``qpos``,
+``params.geom_size``, ...). Files are ``.npz`` with a JSON header naming the env and the
+array shapes, checked on load.
 
 Trivial episodes are filtered as in the adversarial-exploration paper (Hong et al.,
 2019): an episode is trivial when its goal starts within ``TRIVIAL_DISTANCE`` of the
@@ -37,11 +41,12 @@ class Demos:
     """A set of episodes of one env, as host arrays (episode axis first)."""
 
     env_id: str
-    start: dict[str, np.ndarray]  # qpos (N, nq), qvel (N, nv), goal (N, goal size)
+    start: dict[str, np.ndarray]  # the start's leaves by path: qpos (N, nq), qvel (N, nv), goal (N, goal size), ...
     obs: dict[str, np.ndarray]  # each (N, T + 1, ...)
     actions: np.ndarray  # (N, T, action_size)
     rewards: np.ndarray  # (N, T)
     success: np.ndarray  # (N,) bool: the last step's success
+    metrics: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # each (N, T): after each step
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
@@ -49,17 +54,45 @@ class Demos:
     def select(self, idx: np.ndarray) -> "Demos":
         """The episodes at ``idx``."""
         pick = lambda d: {k: v[idx] for k, v in d.items()}  # noqa: E731
-        return Demos(self.env_id, pick(self.start), pick(self.obs), self.actions[idx], self.rewards[idx], self.success[idx])
+        return Demos(self.env_id, pick(self.start), pick(self.obs), self.actions[idx], self.rewards[idx], self.success[idx],
+                     pick(self.metrics))
 
-    def episode_start(self, i: int):
-        """Episode ``i``'s start, for ``env.reset_to``."""
-        return core.EpisodeStart(**{k: jnp.asarray(v[i]) for k, v in self.start.items()})
+    def episode_start(self, i: int, env: core.Env | None = None):
+        """Episode ``i``'s start, for ``env.reset_to``: rebuilt in the structure of
+        ``env.sample_start`` (needed for starts other than ``EpisodeStart``, e.g. Jaco's);
+        without ``env``, an ``EpisodeStart`` of qpos, qvel and goal."""
+        if env is None or not hasattr(env, "sample_start"):
+            return core.EpisodeStart(**{k: jnp.asarray(v[i]) for k, v in self.start.items()})
+        template = jax.eval_shape(env.sample_start, jax.random.key(0))
+        paths, treedef = jax.tree_util.tree_flatten_with_path(template)
+        names = [_path_name(p) for p, _ in paths]
+        if set(names) != set(self.start):
+            raise ValueError(f"the demos' start has fields {sorted(self.start)}, {self.env_id}'s env expects {sorted(names)} "
+                             f"(another config, e.g. randomise?); collect the demos again with this env's config")
+        return treedef.unflatten([jnp.asarray(self.start[n][i]) for n in names])
+
+
+def _path_name(path) -> str:
+    """A pytree path as a flat field name: ``qpos``, ``params.geom_size``, ``appearance.geom_rgb``."""
+    parts = []
+    for k in path:
+        for attr in ("name", "key", "idx"):
+            if hasattr(k, attr):
+                parts.append(str(getattr(k, attr)))
+                break
+    return ".".join(parts)
+
+
+def flatten_start(start) -> dict[str, np.ndarray]:
+    """An episode start pytree (batched or not) as {path name: array} (the file layout)."""
+    paths, _ = jax.tree_util.tree_flatten_with_path(start)
+    return {_path_name(p): np.asarray(leaf) for p, leaf in paths}
 
 
 def trivial(env_id: str, start_obs: dict[str, np.ndarray]) -> np.ndarray:
     """Which episodes are trivial (module docstring), from their reset observations."""
     if env_id not in TRIVIAL_DISTANCE:
-        return np.zeros(len(start_obs["desired_goal"]), bool)
+        return np.zeros(len(next(iter(start_obs.values()))), bool)
     d = np.linalg.norm(start_obs["achieved_goal"] - start_obs["desired_goal"], axis=-1)
     return d < TRIVIAL_DISTANCE[env_id]
 
@@ -78,13 +111,14 @@ def collect(
     """Run the scripted expert until ``episodes`` episodes are kept.
 
     Returns the demos and counts: ``total`` episodes run, ``kept``, ``success_rate`` of
-    the expert over all of them, ``trivial`` episodes dropped.
+    the expert over all of them, ``trivial`` episodes dropped. Every per-step metric of
+    the env is recorded (``Demos.metrics``).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     policy = experts.get(env_id, env)
     batch = min(batch, max(4 * episodes, 64))  # filters can keep few of a round
-    run = jax.jit(lambda k: rollout.expert_episodes(env, policy, k, batch))
+    run = jax.jit(lambda k: expert_rollouts(env, policy, k, batch))
     parts, total, n_success, n_trivial, kept = [], 0, 0, 0, 0
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
@@ -92,7 +126,8 @@ def collect(
         if kept >= episodes:
             break
         key, sub = jax.random.split(key)
-        start, obs, acts, rews, succ = jax.device_get(run(sub))
+        start, obs, acts, rews, metrics = jax.device_get(run(sub))
+        succ = metrics["success"]
         success = np.asarray(succ[:, -1]) > 0.5
         first = {k: v[:, 0] for k, v in obs.items()}
         is_trivial = trivial(env_id, first) if filter_trivial else np.zeros_like(success)
@@ -101,8 +136,7 @@ def collect(
         n_success += int(success.sum())
         n_trivial += int(is_trivial.sum())
         kept += int(keep.sum())
-        s = start.task.start
-        parts.append(Demos(env_id, {"qpos": s.qpos, "qvel": s.qvel, "goal": s.goal}, obs, acts, rews, success).select(keep))
+        parts.append(Demos(env_id, flatten_start(start.task.start), obs, acts, rews, success, metrics).select(keep))
         if verbose:
             print(f"  {total:,} episodes run, {kept:,} kept, expert success {n_success / total:.3f} "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)
@@ -110,6 +144,23 @@ def collect(
         raise RuntimeError(f"only {kept} of {episodes} episodes kept after {total} runs; the expert fails too often")
     demos = concatenate(parts).select(np.arange(episodes))
     return demos, {"total": total, "kept": episodes, "success_rate": n_success / total, "trivial": n_trivial}
+
+
+def expert_rollouts(env: core.Env, policy, key: jax.Array, num_episodes: int):
+    """:func:`mjxrl.rollout.expert_episodes` recording every step's metrics dict in place of
+    its success alone: ``(start_states, obs, actions, rewards, metrics)``."""
+
+    def one(k):
+        k_reset, k_pol = jax.random.split(k)
+        start = env.reset(k_reset)
+        act = lambda s, c, kk: (policy(s.obs, kk), None, c)  # noqa: E731
+        record = lambda s, a, e, nxt: (nxt.obs, a, nxt.reward, nxt.metrics)  # noqa: E731
+        _, (obs, acts, rews, metrics) = rollout.scan_steps(env.step, act, record, start, None,
+                                                           jax.random.split(k_pol, env.episode_length))
+        obs = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), start.obs, obs)
+        return start, obs, acts, rews, metrics
+
+    return jax.vmap(one)(jax.random.split(key, num_episodes))
 
 
 def concatenate(parts: list[Demos]) -> Demos:
@@ -122,12 +173,14 @@ def concatenate(parts: list[Demos]) -> Demos:
         np.concatenate([p.actions for p in parts]),
         np.concatenate([p.rewards for p in parts]),
         np.concatenate([p.success for p in parts]),
+        cat([p.metrics for p in parts]) if parts[0].metrics else {},
     )
 
 
 def _header(demos: Demos) -> dict[str, Any]:
     shapes = {f"start/{k}": list(v.shape[1:]) for k, v in demos.start.items()}
     shapes.update({f"obs/{k}": list(v.shape[1:]) for k, v in demos.obs.items()})
+    shapes.update({f"metrics/{k}": list(v.shape[1:]) for k, v in demos.metrics.items()})
     shapes.update(actions=list(demos.actions.shape[1:]), rewards=list(demos.rewards.shape[1:]), success=[])
     return {"format": FORMAT_VERSION, "env_id": demos.env_id, "episodes": len(demos), "shapes": shapes}
 
@@ -139,6 +192,7 @@ def save(demos: Demos, path: str | pathlib.Path, extra_header: dict[str, Any] | 
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f"start/{k}": v for k, v in demos.start.items()}
     arrays.update({f"obs/{k}": v for k, v in demos.obs.items()})
+    arrays.update({f"metrics/{k}": v for k, v in demos.metrics.items()})
     arrays.update(actions=demos.actions, rewards=demos.rewards, success=demos.success)
     header = {**(extra_header or {}), **_header(demos)}
     arrays["header"] = np.frombuffer(json.dumps(header).encode(), np.uint8)
@@ -210,6 +264,7 @@ def load(path: str | pathlib.Path, env: core.Env | None = None, env_id: str | No
         arrays["actions"],
         arrays["rewards"],
         arrays["success"],
+        {k[8:]: v for k, v in arrays.items() if k.startswith("metrics/")},
     )
     if env is not None:
         _check_env(path, demos, env)

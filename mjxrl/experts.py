@@ -330,6 +330,207 @@ def hand_reach(env) -> Policy:
     return policy
 
 
+
+# -- Kinova Jaco block tasks ------------------------------------------------------------
+
+JACO_HOVER = 0.12  # travel height of the pinch site above a block's centre before descending
+JACO_FUNNEL = 0.03  # horizontal distance over which the approach descends from the hover height
+JACO_AT = 0.012  # pinch site this close (xy, and in height) to the grasp point: close the fingers
+JACO_HELD = 0.03  # block centre this close to the pinch site with the fingers closed on it: held
+JACO_SHUT = (0.55, 1.25)  # finger angles (rad, mean of 3) between which the fingers hold a block; above: empty
+JACO_FINGER_STILL = 0.3  # finger speeds (rad/s) below which closed fingers have stopped on the block
+JACO_LIFT = 0.15  # lift the block's centre this far above its resting height
+JACO_SEAM = 0.02  # Clear: grasp the stack with the pinch site this far below pink's top (the fingertips on pink)
+JACO_CARRY = 0.06  # carried block's lowest point this far above the other block's top while travelling
+JACO_GAIN, JACO_MAX_SPEED, JACO_ROT_GAIN = 4.0, 0.3, 4.0  # Cartesian P gains (1/s) and speed limit (m/s)
+
+
+@struct.dataclass
+class JacoKinematics:
+    """The arm's serial chain (``b_1`` ... ``b_6``, one hinge each) and the pinch site in
+    ``b_6``, from the model: enough for the pinch site's pose and geometric Jacobian as a
+    function of the 6 arm angles in plain JAX (cheap under ``vmap`` on any backend)."""
+
+    body_pos: jax.Array  # (6, 3) in the parent frame
+    body_mat: jax.Array  # (6, 3, 3)
+    jnt_pos: jax.Array  # (6, 3) in the body frame
+    jnt_axis: jax.Array  # (6, 3)
+    base_pos: jax.Array  # (3,) frame of b_1's parent (the world: fused static bodies)
+    base_mat: jax.Array  # (3, 3)
+    site_pos: jax.Array  # (3,) in b_6
+    site_mat: jax.Array  # (3, 3)
+
+
+def _quat2mat(q) -> np.ndarray:
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(q, np.float64))
+    return mat.reshape(3, 3)
+
+
+def jaco_kinematics(m: mujoco.MjModel) -> JacoKinematics:
+    """The chain of the arm joints' bodies in ``m`` (checked to be serial, one hinge per body)."""
+    from mjxrl.envs import jaco
+
+    joints = [m.joint(j).id for j in jaco.ARM_JOINTS]
+    bodies = [int(m.jnt_bodyid[j]) for j in joints]
+    for j, b, parent in zip(joints, bodies, [int(m.body_parentid[bodies[0]])] + bodies[:-1]):
+        if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE or m.body_jntnum[b] != 1 or m.body_parentid[b] != parent:
+            raise ValueError("the Jaco expert needs a serial chain of one hinge per arm body")
+    if m.body_parentid[bodies[0]] != 0:
+        raise ValueError("the Jaco arm's first joint body must hang from the world (fused static base)")
+    site = m.site(jaco.TCP_SITE).id
+    if m.site_bodyid[site] != bodies[-1]:
+        raise ValueError(f"{jaco.TCP_SITE} must sit on the last arm body")
+    f32 = lambda x: jnp.asarray(np.asarray(x), jnp.float32)  # noqa: E731
+    return JacoKinematics(
+        body_pos=f32(m.body_pos[bodies]), body_mat=f32([_quat2mat(m.body_quat[b]) for b in bodies]),
+        jnt_pos=f32(m.jnt_pos[joints]), jnt_axis=f32(m.jnt_axis[joints]),
+        base_pos=f32(np.zeros(3)), base_mat=f32(np.eye(3)),
+        site_pos=f32(m.site_pos[site]), site_mat=f32(_quat2mat(m.site_quat[site])))
+
+
+def _axis_rot(axis: jax.Array, angle: jax.Array) -> jax.Array:
+    """Rotation by ``angle`` about the unit ``axis`` (Rodrigues)."""
+    k = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return jnp.eye(3) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
+
+
+def jaco_forward(kin: JacoKinematics, q: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Pinch site position (3,), rotation (3, 3) and geometric Jacobian (6, 6: linear
+    rows, then angular) for arm angles ``q`` (6,): MuJoCo's forward kinematics of a hinge
+    chain (a hinge turns its body about the joint's anchor)."""
+    pos, mat = kin.base_pos, kin.base_mat
+    anchors, axes = [], []
+    for i in range(6):
+        pos, mat = pos + mat @ kin.body_pos[i], mat @ kin.body_mat[i]
+        anchor, axis = pos + mat @ kin.jnt_pos[i], mat @ kin.jnt_axis[i]
+        rot = _axis_rot(axis, q[i])
+        pos, mat = anchor + rot @ (pos - anchor), rot @ mat
+        anchors.append(anchor), axes.append(axis)
+    site = pos + mat @ kin.site_pos
+    axes, anchors = jnp.stack(axes), jnp.stack(anchors)
+    jac = jnp.concatenate([jnp.cross(axes, site - anchors).T, axes.T])
+    return site, mat @ kin.site_mat, jac
+
+
+def _yaw_of_cube(quat: jax.Array) -> jax.Array:
+    """A cube's yaw about the vertical, modulo its quarter-turn symmetry, in [-pi/4, pi/4)."""
+    w, x, y, z = quat
+    yaw = jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return jnp.mod(yaw + jnp.pi / 4, jnp.pi / 2) - jnp.pi / 4
+
+
+def jaco(env) -> Policy:
+    """Kinova Jaco expert for ``JacoLift``, ``JacoStack`` and ``JacoClear`` (the env's task).
+
+    Reads ``state`` (the arm and finger angles) and ``object`` (block positions and
+    quaternions). Pinch-site Cartesian velocity control: a proportional target velocity
+    (saturating at ``JACO_MAX_SPEED``), with the hand pointing down and turned to the
+    target block's yaw, mapped to arm joint velocities by damped least squares on the
+    geometric Jacobian of :func:`jaco_forward` (forward kinematics of the arm's hinge
+    chain in plain JAX, from the env's model: the same function on every backend and
+    cheap under ``vmap``, where MJX's full kinematics is not on XLA:CPU).
+
+    Phases, from the geometry every step (so a dropped block is approached again):
+      * pick(block): open hand above the block, descend until the pinch site is at the
+        block's centre, close; held (fingers shut on it, the block at the pinch site):
+        lift it (Lift) or carry it. Fingers shut past ``JACO_SHUT[1]`` hold nothing:
+        open and approach again.
+      * Stack / Clear, carrying orange: raise it ``JACO_CARRY`` over pink's top, travel
+        over pink, lower it onto pink; once it rests there (the stack predicate), open
+        and (Stack) back off upwards.
+      * Clear, stacked: grasp the pair at the seam (pinch site just under pink's top,
+        the fingers over both blocks), close and lift both.
+    """
+    from mjxrl.envs import jaco as jaco_env
+
+    m = env.physics.mj_model
+    kin = jaco_kinematics(m)
+    n = env.task.num_blocks
+    arm_q = np.array([m.jnt_qposadr[m.joint(j).id] for j in jaco_env.ARM_JOINTS])
+    finger_q = np.array([m.jnt_qposadr[m.joint(j).id] for j in jaco_env.FINGER_JOINTS])
+    finger_v = np.array([m.jnt_dofadr[m.joint(j).id] for j in jaco_env.FINGER_JOINTS])
+    ctrl_high = jnp.asarray(m.actuator_ctrlrange[:6, 1], jnp.float32)
+    half = 0.5 * env.config.block_size  # nominal: observations do not carry the drawn size
+    lift_z = half + JACO_LIFT
+    cfg = env.config
+    task = env.env_id
+    down = jnp.asarray(_quat2mat(jaco_env.DOWN_QUAT), jnp.float32)
+
+    def arm_action(q, target, yaw):
+        grip, mat, jac = jaco_forward(kin, q)
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        want = jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ down
+        err_r = 0.5 * sum(jnp.cross(mat[:, i], want[:, i]) for i in range(3))
+        vel = JACO_GAIN * (target - grip)
+        vel = vel * jnp.minimum(1.0, JACO_MAX_SPEED / (jnp.linalg.norm(vel) + 1e-9))
+        err = jnp.concatenate([vel, JACO_ROT_GAIN * err_r])
+        dq = jac.T @ jnp.linalg.solve(jac @ jac.T + 1e-3 * jnp.eye(6), err)
+        return dq / ctrl_high, grip, mat
+
+    def hand_yaw(mat):
+        """The hand's yaw about the vertical, relative to ``DOWN_QUAT``."""
+        return jnp.arctan2(mat[1, 0], mat[0, 0]) - jnp.arctan2(down[1, 0], down[0, 0])
+
+    def turn(yaw_from, yaw_to):
+        """The least turn that brings a cube at ``yaw_from`` to a face of one at ``yaw_to``."""
+        return jnp.mod(yaw_to - yaw_from + jnp.pi / 4, jnp.pi / 2) - jnp.pi / 4
+
+    def pick(grip, fingers, finger_vel, grasp_point):
+        """Target and finger command for grasping at ``grasp_point``; whether held."""
+        rel = grasp_point - grip
+        shut = jnp.mean(fingers)
+        empty = shut > JACO_SHUT[1]
+        at = (jnp.linalg.norm(rel[:2]) < JACO_AT) & (jnp.abs(rel[2]) < JACO_AT)
+        # held: the fingers closed on the block and stopped there
+        squeezed = (shut > JACO_SHUT[0]) & (jnp.max(jnp.abs(finger_vel)) < JACO_FINGER_STILL)
+        held = (jnp.linalg.norm(rel) < JACO_HELD) & squeezed & ~empty
+        # a funnel: the height to keep above the grasp point shrinks with the horizontal
+        # distance to it (no switch between travelling and descending to chatter on)
+        funnel = JACO_HOVER * jnp.clip((jnp.linalg.norm(rel[:2]) - 0.5 * JACO_AT) / JACO_FUNNEL, 0.0, 1.0)
+        approach = grasp_point.at[2].add(funnel)
+        target = jnp.where(held, grip, jnp.where(at, grasp_point, approach))
+        close = (at | held) & ~(empty & ~held)
+        return target, jnp.where(close, 1.0, -1.0), held
+
+    def policy(obs: core.Obs, key: jax.Array) -> jax.Array:
+        qpos = obs["state"][: m.nq]
+        q, fingers = qpos[arm_q], qpos[finger_q]
+        finger_vel = obs["state"][m.nq:][finger_v]
+        blocks = obs["object"].reshape(n, 10)
+        pos, quat = blocks[:, 3:6], blocks[:, 6:10]
+        grip, mat, _ = jaco_forward(kin, q)
+        target, grasp, held = pick(grip, fingers, finger_vel, pos[0])
+        hand = hand_yaw(mat)
+        yaw_of = lambda i: _yaw_of_cube(quat[i])  # noqa: E731
+        yaw = hand + jnp.where(held, 0.0, turn(hand, yaw_of(0)))  # fingers square to the block's faces
+        if task == "JacoLift":
+            target = jnp.where(held, grip.at[2].add(lift_z - pos[0, 2]), target)
+        else:
+            pink_top = pos[1, 2] + half
+            dxy = jnp.linalg.norm(pos[0, :2] - pos[1, :2])
+            # the same funnel as the approach: lower orange as it comes over pink
+            funnel = JACO_CARRY * jnp.clip((dxy - 0.2 * cfg.stack_xy) / JACO_FUNNEL, 0.0, 1.0)
+            goal = pos[1].at[2].set(pink_top + half + 0.002 + funnel)
+            target = jnp.where(held, grip + (goal - pos[0]), target)
+            yaw = jnp.where(held, hand + turn(yaw_of(0), yaw_of(1)), yaw)  # carried: square to pink
+            low0 = pos[0, 2] - half
+            stacked = (dxy < cfg.stack_xy) & (jnp.abs(low0 - pink_top) < cfg.stack_gap)
+            if task == "JacoStack":
+                target = jnp.where(stacked, pos[0].at[2].add(JACO_HOVER), target)
+                grasp = jnp.where(stacked, -1.0, grasp)
+            else:
+                seam = pos[1].at[2].set(pink_top - JACO_SEAM)
+                t2, g2, held2 = pick(grip, fingers, finger_vel, seam)
+                t2 = jnp.where(held2, grip.at[2].add(lift_z + 0.05 - pos[1, 2]), t2)
+                target, grasp = jnp.where(stacked, t2, target), jnp.where(stacked, g2, grasp)
+                yaw = jnp.where(stacked, hand + jnp.where(held2, 0.0, turn(hand, yaw_of(1))), yaw)
+        arm, _, _ = arm_action(q, target, yaw)
+        return jnp.clip(jnp.concatenate([arm, jnp.full(3, grasp)]), -1.0, 1.0)
+
+    return policy
+
+
 EXPERTS: dict[str, Policy] = {
     "FetchReach": fetch_reach,
     "FetchPush": fetch_push,
@@ -337,7 +538,9 @@ EXPERTS: dict[str, Policy] = {
     "FetchSlide": fetch_slide,
 }
 # experts calibrated on the env's model: built from the env
-EXPERT_FACTORIES: dict[str, Callable[[core.Env], Policy]] = {"HandReach": hand_reach}
+EXPERT_FACTORIES: dict[str, Callable[[core.Env], Policy]] = {
+    "HandReach": hand_reach, "JacoLift": jaco, "JacoStack": jaco, "JacoClear": jaco,
+}
 
 
 def available() -> list[str]:
