@@ -37,10 +37,14 @@ from benchmarks.train_throughput import _write, device_name, raw_step_runner, st
 from mjxrl import native, physics
 
 
-def bare_batch_runner(num_envs: int, steps: int, threads: int, stage: int, persistent: bool, seed: int = 0, env_id: str = "CheetahRun"):
+def bare_batch_runner(num_envs: int, steps: int, threads: int, stage: int, persistent: bool, seed: int = 0, env_id: str = "CheetahRun",
+                      env_over: dict[str, Any] | None = None, scale_ctrl: bool = False):
     """A timed runner of a bare ``Batch.step`` loop on the same model and start states
-    (``n_substeps`` physics steps per control step, controls written when the model has any)."""
-    env = mjxrl.make(env_id, impl="native", threads=threads)
+    (``n_substeps`` physics steps per control step, controls written when the model has any).
+    ``env_over``: env config overrides (``pixels=False``, ...), as :func:`raw_step_runner`'s;
+    ``scale_ctrl``: write ``action * ctrlrange_high`` as the env does when its actions are
+    in [-1, 1] but its ctrlrange is not (Jaco), so both sides drive the same motion."""
+    env = mjxrl.make(env_id, impl="native", threads=threads, **(env_over or {}))
     start = start_states(env, num_envs, seed).data
     b = mj_batch.Batch(env.physics.mj_model, num_envs, env.physics.sim.threads, persistent=persistent)
     b.state[:] = physics.mj_state(env.physics, start)
@@ -52,6 +56,8 @@ def bare_batch_runner(num_envs: int, steps: int, threads: int, stage: int, persi
     nstep = env.physics.n_substeps
     has_ctrl = env.physics.mj_model.nu > 0
     actions = actions[..., : env.physics.mj_model.nu]
+    if scale_ctrl:
+        actions = actions * env.physics.mj_model.actuator_ctrlrange[:, 1]
 
     def run() -> float:
         t = time.perf_counter()
@@ -65,23 +71,67 @@ def bare_batch_runner(num_envs: int, steps: int, threads: int, stage: int, persi
     return run
 
 
-def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: bool, rounds: int, env_id: str = "CheetahRun") -> dict[str, Any]:
-    """One row at ``num_envs``: native, bare references and (optionally) MJX-JAX.
+def rollout_runner(num_envs: int, steps: int, threads: int, seed: int = 0, env_id: str = "CheetahRun",
+                   env_over: dict[str, Any] | None = None):
+    """A timed runner of ``mujoco.rollout`` on the same model and start states: the whole
+    ``steps * n_substeps`` physics steps of every simulation in one C++ call over ``threads``
+    ``MjData`` (each control held for ``n_substeps``, as the env does), into preallocated
+    outputs; no Python between steps. Each call continues from the last one's final states."""
+    from mujoco import rollout as mj_rollout
+
+    env = mjxrl.make(env_id, impl="native", threads=threads, **(env_over or {}))
+    m = env.physics.mj_model
+    nstep = steps * env.physics.n_substeps
+    full = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    d = mujoco.MjData(m)
+    state0 = np.empty((num_envs, mujoco.mj_stateSize(m, full)))
+    for i, row in enumerate(physics.mj_state(env.physics, start_states(env, num_envs, seed).data)):
+        mujoco.mj_setState(m, d, row, int(mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(m, d, state0[i], full)  # rollout's initial states are mjSTATE_FULLPHYSICS
+    actions = np.random.default_rng(seed).uniform(-1, 1, (steps, num_envs, env.action_size))[..., : m.nu]
+    ctrl = np.ascontiguousarray(np.repeat((actions * m.actuator_ctrlrange[:, 1]).transpose(1, 0, 2), env.physics.n_substeps, axis=1))
+    nthread = env.physics.sim.threads
+    datas = [mujoco.MjData(m) for _ in range(nthread)]
+    out_state = np.empty((num_envs, nstep, state0.shape[-1]))
+    out_sensor = np.empty((num_envs, nstep, m.nsensordata))
+    cur = [np.ascontiguousarray(state0)]
+    pool = mj_rollout.Rollout(nthread=nthread)
+
+    def run() -> float:
+        t = time.perf_counter()
+        pool.rollout(m, datas, cur[0], ctrl, state=out_state, sensordata=out_sensor)
+        elapsed = time.perf_counter() - t
+        cur[0] = np.ascontiguousarray(out_state[:, -1])
+        return elapsed
+
+    run()  # warm-up: thread pool, caches
+    return run
+
+
+def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: bool, rounds: int, env_id: str = "CheetahRun",
+            env_over: dict[str, Any] | None = None, with_rollout: bool = False, scale_ctrl: bool = False,
+            with_persistent: bool = True) -> dict[str, Any]:
+    """One row at ``num_envs``: native, bare references, optionally ``mujoco.rollout``
+    (:func:`rollout_runner`) and MJX-JAX; ``env_over``: env config overrides for every side,
+    ``scale_ctrl`` as :func:`bare_batch_runner`'s; ``with_persistent=False`` skips the two
+    persistent-batch columns (each runner builds its env and start states: minutes on big models).
 
     The runners alternate for ``rounds`` rounds (this CPU's speed drifts by tens of
     percent between minutes); rates are medians, ratios the medians of per-round ratios.
     """
     threads = threads or native.default_threads()
-    ours, compile_s = raw_step_runner(num_envs, steps, "native", threads, env_id=env_id)
-    runners = {
-        "native": (ours, steps),
-        "bare": (bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_NONE), False, env_id=env_id), steps),
-        "bare_persistent": (bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_NONE), True, env_id=env_id), steps),
-        "bare_vel": (bare_batch_runner(num_envs, steps, threads, int(mujoco.mjtStage.mjSTAGE_VEL), True, env_id=env_id), steps),
-    }
+    ours, compile_s = raw_step_runner(num_envs, steps, "native", threads, env_id=env_id, env_over=env_over)
+    bare = lambda stage, persistent: bare_batch_runner(num_envs, steps, threads, int(stage), persistent, env_id=env_id,
+                                                    env_over=env_over, scale_ctrl=scale_ctrl)  # noqa: E731
+    runners = {"native": (ours, steps), "bare": (bare(mujoco.mjtStage.mjSTAGE_NONE, False), steps)}
+    if with_persistent:
+        runners["bare_persistent"] = (bare(mujoco.mjtStage.mjSTAGE_NONE, True), steps)
+        runners["bare_vel"] = (bare(mujoco.mjtStage.mjSTAGE_VEL, True), steps)
+    if with_rollout:
+        runners["rollout"] = (rollout_runner(num_envs, steps, threads, env_id=env_id, env_over=env_over), steps)
     jax_compile = None
     if with_jax:
-        jax_run, jax_compile = raw_step_runner(num_envs, jax_steps, "jax", threads, env_id=env_id)
+        jax_run, jax_compile = raw_step_runner(num_envs, jax_steps, "jax", threads, env_id=env_id, env_over=env_over)
         runners["jax"] = (jax_run, jax_steps)
     rates: dict[str, list[float]] = {k: [] for k in runners}
     for _ in range(rounds):
@@ -95,16 +145,27 @@ def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: b
         "reference_steps_per_s": median("bare"),
         "ratio": ratio("bare"),
         "reference": "mujoco.batch.Batch(nthread=threads).step() loop, same model and start states",
-        "reference_persistent_steps_per_s": median("bare_persistent"),
-        "reference_persistent": "persistent Batch.step(): one MjData per simulation kept between calls, no stage",
-        "persistent_vs_reference": float(np.median(np.asarray(rates["bare_persistent"]) / np.asarray(rates["bare"]))),
-        "reference_vel_steps_per_s": median("bare_vel"),
-        "reference_vel_vs_reference": float(np.median(np.asarray(rates["bare_vel"]) / np.asarray(rates["bare"]))),
-        "ratio_vs_reference_vel": ratio("bare_vel"),
-        "reference_vel": "persistent Batch.step(stage=mjSTAGE_VEL): derived fields at the new state, as native",
         "native_compile_s": compile_s,
         "rates_per_round": rates,
     }
+    if with_persistent:
+        row.update({
+            "reference_persistent_steps_per_s": median("bare_persistent"),
+            "reference_persistent": "persistent Batch.step(): one MjData per simulation kept between calls, no stage",
+            "persistent_vs_reference": float(np.median(np.asarray(rates["bare_persistent"]) / np.asarray(rates["bare"]))),
+            "reference_vel_steps_per_s": median("bare_vel"),
+            "reference_vel_vs_reference": float(np.median(np.asarray(rates["bare_vel"]) / np.asarray(rates["bare"]))),
+            "ratio_vs_reference_vel": ratio("bare_vel"),
+            "reference_vel": "persistent Batch.step(stage=mjSTAGE_VEL): derived fields at the new state, as native",
+        })
+    if env_over:
+        row["env_over"] = dict(env_over)
+    if scale_ctrl:
+        row["reference_ctrl"] = "action * actuator_ctrlrange[:, 1], as the env"
+    if with_rollout:
+        row.update(reference_rollout_steps_per_s=median("rollout"), ratio_vs_rollout=ratio("rollout"),
+                   reference_rollout="mujoco.rollout.Rollout(nthread=threads): all physics steps in one call, "
+                                     "full state and sensordata written per physics step")
     if with_jax:
         row.update(jax_steps_per_s=median("jax"), jax_compile_s=jax_compile, ratio_vs_jax=ratio("jax"))
     return row
