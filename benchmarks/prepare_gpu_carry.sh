@@ -8,6 +8,8 @@ src=$(python3 -c "import importlib.util as u; print(list(u.find_spec('dm_control
 rm -f .whl/mjxrl-*.whl; rm -rf .whl_extra && mkdir -p .whl_extra/dm_control/suite && touch .whl_extra/dm_control/__init__.py
 cp "$src"/suite/*.xml .whl_extra/dm_control/suite/ && cp -r "$src"/suite/common .whl_extra/dm_control/suite/
 rm -f .whl/mjxrl-*.whl; rm -rf .whl_extra/dm_control/suite/common/__pycache__ .whl_extra/dm_control/suite/common/*.py
+# the Kinova Jaco model (envs/jaco.py reads dm_control's third_party/kinova folder)
+mkdir -p .whl_extra/dm_control/third_party && cp -r "$src"/third_party/kinova .whl_extra/dm_control/third_party/
 # the Fetch and Shadow-hand assets of gymnasium-robotics (envs/fetch.py and envs/shadow_hand.py only read its asset folders)
 gr=$(python3 -c "import importlib.util as u; print(list(u.find_spec('gymnasium_robotics').submodule_search_locations)[0])")
 mkdir -p .whl_extra/gymnasium_robotics/envs/assets/stls && touch .whl_extra/gymnasium_robotics/__init__.py
