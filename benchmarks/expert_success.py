@@ -25,7 +25,7 @@ import numpy as np
 
 import mjxrl
 from benchmarks.train_throughput import _write, device_name, versions
-from mjxrl import demos, experts
+from mjxrl import experts, rollout
 
 
 def _parse_override(kv: str) -> tuple[str, object]:
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> None:
         env = mjxrl.make(env_id, **env_overrides)
         t = time.perf_counter()
         policy, key = experts.get(env_id, env), jax.random.PRNGKey(args.seed)
-        *_, metrics = jax.device_get(jax.jit(lambda k: demos.expert_rollouts(env, policy, k, args.episodes))(key))
+        *_, metrics = jax.device_get(jax.jit(lambda k: rollout.expert_episodes(env, policy, k, args.episodes))(key))
         rate = float(np.mean(metrics["success"][:, -1]))
         row = dict(base, env_id=env_id, impl=env.physics.impl, episodes=args.episodes, seed=args.seed,
                    overrides=env_overrides, success_rate=rate, seconds=time.perf_counter() - t)

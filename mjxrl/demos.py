@@ -118,7 +118,7 @@ def collect(
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     policy = experts.get(env_id, env)
     batch = min(batch, max(4 * episodes, 64))  # filters can keep few of a round
-    run = jax.jit(lambda k: expert_rollouts(env, policy, k, batch))
+    run = jax.jit(lambda k: rollout.expert_episodes(env, policy, k, batch))
     parts, total, n_success, n_trivial, kept = [], 0, 0, 0, 0
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
@@ -144,23 +144,6 @@ def collect(
         raise RuntimeError(f"only {kept} of {episodes} episodes kept after {total} runs; the expert fails too often")
     demos = concatenate(parts).select(np.arange(episodes))
     return demos, {"total": total, "kept": episodes, "success_rate": n_success / total, "trivial": n_trivial}
-
-
-def expert_rollouts(env: core.Env, policy, key: jax.Array, num_episodes: int):
-    """:func:`mjxrl.rollout.expert_episodes` recording every step's metrics dict in place of
-    its success alone: ``(start_states, obs, actions, rewards, metrics)``."""
-
-    def one(k):
-        k_reset, k_pol = jax.random.split(k)
-        start = env.reset(k_reset)
-        act = lambda s, c, kk: (policy(s.obs, kk), None, c)  # noqa: E731
-        record = lambda s, a, e, nxt: (nxt.obs, a, nxt.reward, nxt.metrics)  # noqa: E731
-        _, (obs, acts, rews, metrics) = rollout.scan_steps(env.step, act, record, start, None,
-                                                           jax.random.split(k_pol, env.episode_length))
-        obs = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), start.obs, obs)
-        return start, obs, acts, rews, metrics
-
-    return jax.vmap(one)(jax.random.split(key, num_episodes))
 
 
 def concatenate(parts: list[Demos]) -> Demos:

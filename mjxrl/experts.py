@@ -562,5 +562,5 @@ def evaluate(env: core.Env, policy: Policy, key: jax.Array, num_episodes: int) -
     """Fraction of episodes that end in success (the last step's ``success`` metric)."""
     from mjxrl import rollout
 
-    *_, succ = jax.jit(lambda k: rollout.expert_episodes(env, policy, k, num_episodes))(key)
-    return float(jnp.mean(succ[:, -1]))
+    *_, metrics = jax.jit(lambda k: rollout.expert_episodes(env, policy, k, num_episodes))(key)
+    return float(jnp.mean(metrics["success"][:, -1]))

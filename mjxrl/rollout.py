@@ -166,20 +166,20 @@ def expert_episodes(env: core.Env, policy: Callable[[core.Obs, jax.Array], jax.A
                     num_episodes: int):
     """``num_episodes`` full episodes of a scripted ``policy(obs, key)`` from fresh resets, in parallel.
 
-    Returns ``(start_states, obs, actions, rewards, success)`` with axes (episode, step, ...):
-    ``obs`` has ``episode_length + 1`` entries (the reset observation first), ``success``
-    is each step's ``success`` metric.
+    Returns ``(start_states, obs, actions, rewards, metrics)`` with axes (episode, step, ...):
+    ``obs`` has ``episode_length + 1`` entries (the reset observation first), ``metrics``
+    is each step's metrics dict (``success``, and e.g. ``stage`` on the Jaco tasks).
     """
 
     def one(k):
         k_reset, k_pol = jax.random.split(k)
         start = env.reset(k_reset)
         act = lambda s, c, kk: (policy(s.obs, kk), None, c)  # noqa: E731
-        record = lambda s, a, e, nxt: (nxt.obs, a, nxt.reward, nxt.metrics["success"])  # noqa: E731
-        _, (obs, acts, rews, succ) = scan_steps(env.step, act, record, start, None,
-                                                jax.random.split(k_pol, env.episode_length))
+        record = lambda s, a, e, nxt: (nxt.obs, a, nxt.reward, nxt.metrics)  # noqa: E731
+        _, (obs, acts, rews, metrics) = scan_steps(env.step, act, record, start, None,
+                                                   jax.random.split(k_pol, env.episode_length))
         obs = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), start.obs, obs)
-        return start, obs, acts, rews, succ
+        return start, obs, acts, rews, metrics
 
     return jax.vmap(one)(jax.random.split(key, num_episodes))
 

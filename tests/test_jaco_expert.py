@@ -45,7 +45,7 @@ def test_registered():
 
 def test_expert_lifts_the_block(lift):
     policy = experts.get("JacoLift", lift)
-    *_, metrics = jax.jit(lambda k: demos.expert_rollouts(lift, policy, k, 8))(jax.random.PRNGKey(0))
+    *_, metrics = jax.jit(lambda k: rollout.expert_episodes(lift, policy, k, 8))(jax.random.PRNGKey(0))
     max_stage = np.asarray(metrics["max_stage"][:, -1])
     assert (max_stage == 2).sum() >= 7, max_stage
     assert np.asarray(metrics["success"][:, -1]).sum() >= 7
