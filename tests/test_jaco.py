@@ -28,13 +28,9 @@ def clear():
 
 
 def _mjx():
-    """MJX-JAX, or a skip where the installed mujoco-mjx cannot load this MuJoCo's models."""
+    """MJX-JAX (a mujoco-mjx that cannot load this MuJoCo's models fails here: pyproject pins the pair)."""
     from mujoco import mjx
 
-    try:
-        mjx.put_model(mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='1'/></worldbody></mujoco>"))
-    except AttributeError as e:  # mujoco-mjx built for another MuJoCo release
-        pytest.skip(f"mujoco-mjx does not match mujoco {mujoco.__version__}: {e}")
     return mjx
 
 
