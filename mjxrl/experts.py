@@ -29,6 +29,27 @@ episodes, fore/middle/little finger meeting the thumb 0.98/1.00/1.00, the ring f
 (``cpu_expert_success_hand_contacts.json``): the distal capsules stop the tips 12-14 mm
 apart where the goals put them 4-8 mm apart.
 
+Jaco block tasks (native physics, 100 episodes, seed 0; ``python -m benchmarks.expert_success
+--env-ids JacoLift,JacoStack,JacoClear --episodes 100 --out
+benchmarks/results/cpu_expert_success_jaco.json``; success = the final stage at the last step):
+
+==========  =======  ==============================================
+task        success  highest stage reached (episodes per stage)
+==========  =======  ==============================================
+JacoLift    1.00     lift 100
+JacoStack   0.95     reach 3, lift 2, stacked 95
+JacoClear   0.00     reach 2, lift 2, stacked 90, both lifted 6
+==========  =======  ==============================================
+
+JacoClear fails at its last stage: with orange on pink the palm collider (its lowest point
+7 cm above the pinch site) rests on orange's top, so the pinch site gets no lower than
+3 cm (pink's centre + 5 mm), and the one-hinge fingers curl so that their knuckle
+capsules, on orange, stop them before the tips reach pink's faces: the hand lifts orange
+alone. Tried and measured without success (16 episodes each): a lower seam target
+(blocked by the palm), orange set on pink turned 45 degrees (pink's edges under the
+tips), orange set 12 mm off centre towards or away from the thumb, a slow pair lift
+(0.02 and 0.05 m/s).
+
 Failure modes: Push loses the object when a push starts off-centre and the object
 turns away (the expert re-approaches, which can run out of steps); Slide strikes once
 at the speed Coulomb friction needs, and goals more than ~0.6 m away need more than
