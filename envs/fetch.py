@@ -33,7 +33,8 @@ the finger joints are then set to 0 and the state is forwarded. Observation (``o
 finger qpos (r, l), [object Euler xyz (``rotations.mat2euler``), object linear velocity
 relative to the grip's, object angular velocity,] grip linear velocity, finger qvel;
 every velocity multiplied by dt = 0.04. ``achieved_goal``: grip site (Reach) or object
-site. Goals: ``initial_gripper_xpos + U(-target_range, target_range)^3``; object tasks
+site. ``object`` (mjxrl's, object-centric: a GAIL discriminator's input): achieved -
+desired goal [, object - grip]. ``state``: ``observation`` and the goal. Goals: ``initial_gripper_xpos + U(-target_range, target_range)^3``; object tasks
 add ``target_offset``, put z at the settled object height, and (PickAndPlace) lift it by
 ``U(0, 0.45)`` half the time. Object xy: ``initial_gripper_xy + U(-obj_range, obj_range)^2``
 resampled while within 0.1 m of the gripper. Reward sparse ``-(d > 0.05)`` or dense
@@ -340,11 +341,18 @@ class FetchEnv(core.Env):
 
     def _obs(self, data, goal: jax.Array) -> core.Obs:
         observation = self._observation(data)
+        achieved = self.achieved_goal(data)
+        # object-centric features (a GAIL discriminator's input): the goal relative to what must
+        # reach it, and on the object tasks the object relative to the gripper
+        offsets = [achieved - goal]
+        if self.task.has_object:
+            offsets.append(achieved - data.site_xpos[self._grip_site])
         return {
             "state": jnp.concatenate([observation, goal]),  # what a goal-conditioned policy sees
             "observation": observation,
-            "achieved_goal": self.achieved_goal(data),
+            "achieved_goal": achieved,
             "desired_goal": goal,
+            "object": jnp.concatenate(offsets),
         }
 
     def distance(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:

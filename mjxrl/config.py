@@ -51,7 +51,9 @@ def _coerce(value: Any, annotation: Any, name: str) -> Any:
             try:
                 value = json.loads(value if value.startswith("[") else f"[{value}]")
             except json.JSONDecodeError:
-                raise ValueError(f"bad value {value!r} for {name}: expected a list like 64,64 or [64, 64]") from None
+                if not (args and args[0] is str and not value.startswith("[")):
+                    raise ValueError(f"bad value {value!r} for {name}: expected a list like 64,64 or [64, 64]") from None
+                value = [v.strip() for v in value.split(",") if v.strip()]  # names: state,object
         if not isinstance(value, (list, tuple)):
             raise ValueError(f"bad value {value!r} for {name}: expected a list like 64,64 or [64, 64]")
         inner = args[0] if args else Any

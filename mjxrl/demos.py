@@ -3,8 +3,10 @@
 An episode stores its start (the env's start pytree: ``EpisodeStart`` qpos, qvel, goal
 for the goal envs; ``JacoStart`` qpos, qvel, block sizes and, when randomised, the
 physics and appearance draws; reset to it with ``env.reset_to`` to replay it exactly),
-the observations (reset observation first: ``T + 1`` entries), the actions, rewards,
-per-step metrics (e.g. the Jaco tasks' ``stage``; absent in older files) and success.
+the observations (reset observation first: ``T + 1`` entries), the physical state
+``qpos``/``qvel`` at each of those steps (to start an episode mid-demonstration, the
+curriculum of :class:`mjxrl.wrappers.DemoCurriculum`; absent in older files), the actions,
+rewards, per-step metrics (e.g. the Jaco tasks' ``stage``; absent in older files) and success.
 The start's leaves are stored flat under their pytree paths (``qpos``,
 ``params.geom_size``, ...). Files are ``.npz`` with a JSON header naming the env and the
 array shapes, checked on load.
@@ -47,6 +49,7 @@ class Demos:
     rewards: np.ndarray  # (N, T)
     success: np.ndarray  # (N,) bool: the last step's success
     metrics: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # each (N, T): after each step
+    physics: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)  # qpos, qvel: each (N, T + 1, ...)
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
@@ -55,21 +58,66 @@ class Demos:
         """The episodes at ``idx``."""
         pick = lambda d: {k: v[idx] for k, v in d.items()}  # noqa: E731
         return Demos(self.env_id, pick(self.start), pick(self.obs), self.actions[idx], self.rewards[idx], self.success[idx],
-                     pick(self.metrics))
+                     pick(self.metrics), pick(self.physics))
 
     def episode_start(self, i: int, env: core.Env | None = None):
         """Episode ``i``'s start, for ``env.reset_to``: rebuilt in the structure of
         ``env.sample_start`` (needed for starts other than ``EpisodeStart``, e.g. Jaco's);
         without ``env``, an ``EpisodeStart`` of qpos, qvel and goal."""
+        return jax.tree.map(lambda x: x[i], self.starts(env))
+
+    def starts(self, env: core.Env | None = None):
+        """Every episode's start as one batched pytree (leading axis: episode), in the
+        structure of ``env.sample_start`` (or an ``EpisodeStart`` without ``env``)."""
         if env is None or not hasattr(env, "sample_start"):
-            return core.EpisodeStart(**{k: jnp.asarray(v[i]) for k, v in self.start.items()})
+            return core.EpisodeStart(**{k: jnp.asarray(v) for k, v in self.start.items()})
         template = jax.eval_shape(env.sample_start, jax.random.key(0))
         paths, treedef = jax.tree_util.tree_flatten_with_path(template)
         names = [_path_name(p) for p, _ in paths]
         if set(names) != set(self.start):
             raise ValueError(f"the demos' start has fields {sorted(self.start)}, {self.env_id}'s env expects {sorted(names)} "
                              f"(another config, e.g. randomise?); collect the demos again with this env's config")
-        return treedef.unflatten([jnp.asarray(self.start[n][i]) for n in names])
+        return treedef.unflatten([jnp.asarray(self.start[n]) for n in names])
+
+
+@dataclasses.dataclass(frozen=True)
+class CurriculumPool:
+    """Demonstration states to start episodes from, grouped in clusters (stages).
+
+    Attributes (M states): ``episode`` (M,) the demo episode each state is from (its start
+    supplies everything but the physical state), ``qpos``/``qvel`` (M, ...), ``cluster``
+    (M,) the state's cluster id, ``clusters`` the distinct cluster ids.
+    """
+
+    episode: np.ndarray
+    qpos: np.ndarray
+    qvel: np.ndarray
+    cluster: np.ndarray
+    clusters: tuple[int, ...]
+
+
+def curriculum_pool(demos: Demos, stage_metric: str = "stage") -> CurriculumPool:
+    """The states of ``demos`` after each of their steps but the last, clustered by the
+    per-step metric ``stage_metric`` (one cluster when the demos do not record it).
+
+    The reset states themselves are left out: they are the env's own resets, which the
+    curriculum draws with its probability ``eps`` anyway.
+    """
+    if not demos.physics:
+        raise ValueError("these demos record no per-step physical states (an older file); collect them again with "
+                         "`mjxrl demos collect ENV_ID`")
+    n, horizon = demos.actions.shape[:2]
+    if horizon < 2:
+        raise ValueError("a curriculum needs demonstrations of at least 2 steps")
+    steps = np.arange(1, horizon)  # physics[:, t]: the state after t steps; metrics[:, t - 1]: its stage
+    episode = np.repeat(np.arange(n), len(steps))
+    flat = lambda a: a[:, steps].reshape((n * len(steps),) + a.shape[2:])  # noqa: E731
+    if stage_metric in demos.metrics:
+        cluster = np.rint(demos.metrics[stage_metric][:, steps - 1]).astype(np.int32).reshape(-1)
+    else:
+        cluster = np.zeros(n * len(steps), np.int32)
+    return CurriculumPool(episode, flat(demos.physics["qpos"]), flat(demos.physics["qvel"]), cluster,
+                          tuple(int(c) for c in np.unique(cluster)))
 
 
 def _path_name(path) -> str:
@@ -126,7 +174,7 @@ def collect(
         if kept >= episodes:
             break
         key, sub = jax.random.split(key)
-        start, obs, acts, rews, metrics = jax.device_get(run(sub))
+        start, obs, acts, rews, phys, metrics = jax.device_get(run(sub))
         succ = metrics["success"]
         success = np.asarray(succ[:, -1]) > 0.5
         first = {k: v[:, 0] for k, v in obs.items()}
@@ -136,7 +184,7 @@ def collect(
         n_success += int(success.sum())
         n_trivial += int(is_trivial.sum())
         kept += int(keep.sum())
-        parts.append(Demos(env_id, flatten_start(start.task.start), obs, acts, rews, success, metrics).select(keep))
+        parts.append(Demos(env_id, flatten_start(start.task.start), obs, acts, rews, success, metrics, phys).select(keep))
         if verbose:
             print(f"  {total:,} episodes run, {kept:,} kept, expert success {n_success / total:.3f} "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)
@@ -157,6 +205,7 @@ def concatenate(parts: list[Demos]) -> Demos:
         np.concatenate([p.rewards for p in parts]),
         np.concatenate([p.success for p in parts]),
         cat([p.metrics for p in parts]) if parts[0].metrics else {},
+        cat([p.physics for p in parts]) if parts[0].physics else {},
     )
 
 
@@ -164,6 +213,7 @@ def _header(demos: Demos) -> dict[str, Any]:
     shapes = {f"start/{k}": list(v.shape[1:]) for k, v in demos.start.items()}
     shapes.update({f"obs/{k}": list(v.shape[1:]) for k, v in demos.obs.items()})
     shapes.update({f"metrics/{k}": list(v.shape[1:]) for k, v in demos.metrics.items()})
+    shapes.update({f"physics/{k}": list(v.shape[1:]) for k, v in demos.physics.items()})
     shapes.update(actions=list(demos.actions.shape[1:]), rewards=list(demos.rewards.shape[1:]), success=[])
     return {"format": FORMAT_VERSION, "env_id": demos.env_id, "episodes": len(demos), "shapes": shapes}
 
@@ -176,6 +226,7 @@ def save(demos: Demos, path: str | pathlib.Path, extra_header: dict[str, Any] | 
     arrays = {f"start/{k}": v for k, v in demos.start.items()}
     arrays.update({f"obs/{k}": v for k, v in demos.obs.items()})
     arrays.update({f"metrics/{k}": v for k, v in demos.metrics.items()})
+    arrays.update({f"physics/{k}": v for k, v in demos.physics.items()})
     arrays.update(actions=demos.actions, rewards=demos.rewards, success=demos.success)
     header = {**(extra_header or {}), **_header(demos)}
     arrays["header"] = np.frombuffer(json.dumps(header).encode(), np.uint8)
@@ -248,6 +299,7 @@ def load(path: str | pathlib.Path, env: core.Env | None = None, env_id: str | No
         arrays["rewards"],
         arrays["success"],
         {k[8:]: v for k, v in arrays.items() if k.startswith("metrics/")},
+        {k[8:]: v for k, v in arrays.items() if k.startswith("physics/")},
     )
     if env is not None:
         _check_env(path, demos, env)
@@ -293,6 +345,8 @@ def cached_split(env: core.Env, env_id: str, train: int, held_out: int, *, seed:
         try:
             if read_header(path).get("expert_version") == version:
                 data = load(path, env=env, env_id=env_id)
+                if not data.physics:  # written before the per-step physical states were recorded
+                    data = None
         except ValueError as exc:
             print(f"mjxrl: {exc}; collecting the demonstrations again", file=sys.stderr, flush=True)
     if data is None:

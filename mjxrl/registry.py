@@ -15,6 +15,7 @@ from typing import Any, Callable
 _ALGOS: dict[str, tuple[str, str, str]] = {
     "ppo": ("mjxrl.algos.ppo", "PPOConfig", "program"),
     "exploration": ("mjxrl.algos.exploration", "ExplorationConfig", "program"),
+    "gail": ("mjxrl.algos.gail", "GAILConfig", "program"),
 }
 
 

@@ -146,40 +146,57 @@ def _start_carry(learner, carry, steps):
 def evaluate_returns(env: core.Env, learner: learner_lib.Learner, learner_state: Any, key: jax.Array, num_envs: int,
                      deterministic: bool = True) -> jax.Array:
     """Return of one episode per env (``num_envs`` episodes from fresh resets), acting with ``learner``."""
+    return evaluate_episodes(env, learner, learner_state, key, num_envs, deterministic, metrics=False)["return"]
+
+
+def evaluate_episodes(env: core.Env, learner: learner_lib.Learner, learner_state: Any, key: jax.Array, num_envs: int,
+                      deterministic: bool = True, metrics: bool = True) -> dict[str, jax.Array]:
+    """One episode per env (``num_envs`` episodes from fresh resets), acting with ``learner``:
+    ``{"return": (num_envs,)}`` and, with ``metrics``, each of the env's metrics at the
+    episode's last step (e.g. ``success``, ``max_stage``)."""
     vec = wrappers.VecEnv(env, num_envs)
     key, k_env = jax.random.split(key)
     state = vec.reset(k_env)
 
     def record(s, action, extras, nxt):
-        return nxt.reward, nxt.done
+        return nxt.reward, nxt.done, (nxt.stats.done_metrics if metrics else {})
 
     carry = (learner.initial_carry((num_envs,)), key)
-    _, (reward, done) = scan_steps(vec.step, _learner_policy(learner, learner_state, deterministic), record, state,
-                                   carry, length=env.episode_length)
+    _, (reward, done, final) = scan_steps(vec.step, _learner_policy(learner, learner_state, deterministic), record,
+                                          state, carry, length=env.episode_length)
     # each env's first episode only: steps up to and including its first end, summed in step order
     finished_before = jnp.cumsum(done, axis=0) - done > 0
     total, _ = jax.lax.scan(lambda acc, r: (acc + r, None), jnp.zeros(num_envs), jnp.where(finished_before, 0.0, reward))
-    return total
+    out = {"return": total}
+    first_end = jnp.argmax(done, axis=0)  # every episode ends within episode_length steps
+    for name, values in final.items():
+        out[name] = jnp.take_along_axis(values, first_end[None], axis=0)[0]
+    return out
 
 
 def expert_episodes(env: core.Env, policy: Callable[[core.Obs, jax.Array], jax.Array], key: jax.Array,
                     num_episodes: int):
     """``num_episodes`` full episodes of a scripted ``policy(obs, key)`` from fresh resets, in parallel.
 
-    Returns ``(start_states, obs, actions, rewards, metrics)`` with axes (episode, step, ...):
-    ``obs`` has ``episode_length + 1`` entries (the reset observation first), ``metrics``
-    is each step's metrics dict (``success``, and e.g. ``stage`` on the Jaco tasks).
+    Returns ``(start_states, obs, actions, rewards, physics, metrics)`` with axes (episode,
+    step, ...): ``obs`` and ``physics`` (the physical state ``qpos``, ``qvel``, from which
+    ``env.reset_to`` can start an episode mid-demonstration) have ``episode_length + 1``
+    entries (the reset first), ``metrics`` is each step's metrics dict (``success``, and
+    e.g. ``stage`` on the Jaco tasks).
     """
 
     def one(k):
         k_reset, k_pol = jax.random.split(k)
         start = env.reset(k_reset)
+        physical = lambda s: {"qpos": s.data.qpos, "qvel": s.data.qvel}  # noqa: E731
         act = lambda s, c, kk: (policy(s.obs, kk), None, c)  # noqa: E731
-        record = lambda s, a, e, nxt: (nxt.obs, a, nxt.reward, nxt.metrics)  # noqa: E731
-        _, (obs, acts, rews, metrics) = scan_steps(env.step, act, record, start, None,
-                                                   jax.random.split(k_pol, env.episode_length))
-        obs = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), start.obs, obs)
-        return start, obs, acts, rews, metrics
+        record = lambda s, a, e, nxt: (nxt.obs, a, nxt.reward, physical(nxt), nxt.metrics)  # noqa: E731
+        _, (obs, acts, rews, phys, metrics) = scan_steps(env.step, act, record, start, None,
+                                                         jax.random.split(k_pol, env.episode_length))
+        prepend = lambda first, rest: jnp.concatenate([first[None], rest])  # noqa: E731
+        obs = jax.tree.map(prepend, start.obs, obs)
+        phys = jax.tree.map(prepend, physical(start), phys)
+        return start, obs, acts, rews, phys, metrics
 
     return jax.vmap(one)(jax.random.split(key, num_episodes))
 

@@ -142,7 +142,13 @@ class Pixels(Wrapper):
         return render.render_data(self.scene, state.data, appearance).rgb
 
     def reset(self, key: jax.Array) -> core.EnvState:
-        state = self.env.reset(key)
+        return self._begin(self.env.reset(key), key)
+
+    def reset_to(self, start: Any, key: jax.Array) -> core.EnvState:
+        """The wrapped env's ``reset_to``, with this wrapper's episode start (frames, appearance)."""
+        return self._begin(self.env.reset_to(start, key), key)
+
+    def _begin(self, state: core.EnvState, key: jax.Array) -> core.EnvState:
         appearance = None
         if self.randomiser is not None:
             appearance = self.randomiser(self.scene, jax.random.fold_in(key, 0x70697865))
@@ -502,7 +508,13 @@ class SimToReal(Wrapper):
         return out
 
     def reset(self, key: jax.Array) -> core.EnvState:
-        state = self.env.reset(key)
+        return self._begin(self.env.reset(key))
+
+    def reset_to(self, start: Any, key: jax.Array) -> core.EnvState:
+        """The wrapped env's ``reset_to``, with this wrapper's episode start (held readings)."""
+        return self._begin(self.env.reset_to(start, key))
+
+    def _begin(self, state: core.EnvState) -> core.EnvState:
         if not self.sim_config.enabled:
             return state
         steps = jnp.zeros((), jnp.int32)
@@ -533,3 +545,57 @@ class SimToReal(Wrapper):
                 obs[name] = read[name]
         clean = {k: new.obs[k] for k in self.keys}
         return new.replace(obs=obs, task=SimToRealTask(new.task, clean, action, steps))
+
+
+class DemoCurriculum(Wrapper):
+    """Demonstrations as a reset curriculum (Zhu et al. 2018, sec. 3.2.2).
+
+    Each reset, with probability ``eps`` the episode starts from the env's own reset;
+    otherwise a cluster (stage) of the :class:`mjxrl.demos.CurriculumPool` is chosen
+    uniformly and the episode starts from a state drawn uniformly from that cluster,
+    through the env's exact ``reset_to`` (its demo episode's start with the recorded
+    ``qpos``/``qvel``). ``eps = 1`` is the env's own reset distribution. Steps are the
+    env's; an episode from a demo state runs the env's full episode length.
+
+    Args:
+      env: an env with ``reset_to`` whose starts have ``qpos`` and ``qvel`` fields.
+      starts: the demo episodes' starts, batched (``Demos.starts(env)``).
+      pool: the states to start from (``demos.curriculum_pool``).
+      eps: probability of the env's own reset.
+    """
+
+    def __init__(self, env: core.Env, starts: Any, pool: Any, eps: float):
+        super().__init__(env)
+        if not 0.0 <= eps <= 1.0:
+            raise ValueError(f"the curriculum's eps (probability of the env's own reset) must be in [0, 1], got {eps}")
+        if not hasattr(env, "reset_to"):
+            raise ValueError(f"{type(env).__name__} has no reset_to: it cannot start episodes from demonstration states")
+        for field in ("qpos", "qvel"):
+            if not hasattr(starts, field):
+                raise ValueError(f"the env's episode starts ({type(starts).__name__}) have no {field!r} field to set")
+        self.eps = float(eps)
+        self._starts = starts
+        self._episode = jnp.asarray(pool.episode, jnp.int32)
+        self._qpos = jnp.asarray(pool.qpos, jnp.float32)
+        self._qvel = jnp.asarray(pool.qvel, jnp.float32)
+        # uniform over clusters, then uniform within the chosen one
+        _, inverse, counts = np.unique(np.asarray(pool.cluster), return_inverse=True, return_counts=True)
+        self._log_weight = jnp.asarray(-np.log(len(counts) * counts[inverse]), jnp.float32)
+        self.cluster = jnp.asarray(pool.cluster, jnp.int32)
+
+    def demo_state(self, key: jax.Array) -> tuple[Any, jax.Array]:
+        """A start drawn as the curriculum draws it, and its index in the pool."""
+        j = jax.random.categorical(key, self._log_weight)
+        start = jax.tree.map(lambda x: x[self._episode[j]], self._starts)
+        return start.replace(qpos=self._qpos[j], qvel=self._qvel[j]), j
+
+    def reset(self, key: jax.Array) -> core.EnvState:
+        k_choice, k_pick, k_env = jax.random.split(key, 3)
+        if self.eps == 1.0:
+            return self.env.reset(k_env)
+        demo = self.env.reset_to(self.demo_state(k_pick)[0], k_env)
+        if self.eps == 0.0:
+            return demo
+        fresh = self.env.reset(k_env)
+        own = jax.random.uniform(k_choice) < self.eps
+        return jax.tree.map(lambda a, b: jnp.where(own, a, b), fresh, demo)

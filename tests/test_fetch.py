@@ -207,7 +207,7 @@ def test_demos_round_trip_and_errors(tmp_path, envs, reach_demos):
     np.testing.assert_array_equal(back.start["qpos"], data.start["qpos"])
     with pytest.raises(ValueError, match="holds FetchReach demos, not FetchPush"):
         demos.load(path, env_id="FetchPush")
-    with pytest.raises(ValueError, match="observation 'observation' has shape"):
+    with pytest.raises(ValueError, match="observation '(object|observation|state)' has shape"):
         demos.load(path, env=envs["FetchPush"])
     with pytest.raises(FileNotFoundError, match="mjxrl demos collect"):
         demos.load(tmp_path / "missing.npz")

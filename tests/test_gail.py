@@ -1,0 +1,146 @@
+"""Reinforcement + imitation (--algo gail): the discriminator, its reward, the hybrid
+reward's endpoints, the demonstration curriculum and exact resume, on native FetchReach."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mjxrl
+from mjxrl import checkpoint, demos, loops, rollout, wrappers
+from mjxrl.algos import gail
+from mjxrl.algos.gail import discriminator as disc_lib
+
+from conftest import SMALL_PPO
+
+
+@pytest.fixture(scope="module")
+def env():
+    return mjxrl.make("FetchReach", impl="native")
+
+
+@pytest.fixture(scope="module")
+def reach_demos(env):
+    data, _ = demos.collect(env, "FetchReach", 16, filter_trivial=True, seed=0, batch=64, verbose=False)
+    return data
+
+
+def _random_batch(env, num: int, steps: int, seed: int = 0) -> rollout.Transition:
+    """``num`` episodes of ``steps`` uniform random actions as a ``[num, steps]`` batch."""
+
+    @jax.jit
+    def run(key):
+        k_reset, k_act = jax.random.split(key)
+        start = jax.vmap(env.reset)(jax.random.split(k_reset, num))
+        actions = jax.random.uniform(k_act, (steps, num, env.action_size), minval=-1.0, maxval=1.0)
+
+        def body(s, a):
+            nxt = jax.vmap(env.step)(s, a)
+            return nxt, rollout.Transition(obs=s.obs, action=a, extras=None, reward=nxt.reward,
+                                           terminated=nxt.terminated, truncated=nxt.truncated, final_obs=nxt.obs,
+                                           reset=jnp.zeros(num, bool))
+
+        return jax.lax.scan(body, start, actions)[1]
+
+    return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), run(jax.random.PRNGKey(seed)))
+
+
+def test_gail_reward_is_minus_log_one_minus_d_clipped():
+    logit = jnp.array([-30.0, -2.0, 0.0, 1.5, 4.0, 50.0])
+    d = jax.nn.sigmoid(logit)
+    r = gail.gail_reward(logit, 10.0)
+    np.testing.assert_allclose(r[1:5], -jnp.log(1.0 - d[1:5]), rtol=1e-5)
+    assert r[0] >= 0.0 and r[0] < 1e-6  # agent-like: no reward
+    assert r[-1] == 10.0  # clipped at the paper's 10
+    assert np.all(np.diff(np.asarray(r)) >= 0)
+
+
+def test_discriminator_separates_demos_from_random_transitions(env, reach_demos):
+    config = disc_lib.DiscriminatorConfig(learning_rate=1e-3, updates_per_batch=50, batch_size=128)
+    learner = disc_lib.make(config, gail.demo_features(config, reach_demos))
+    batch = _random_batch(env, 16, 50)
+    reward = jax.jit(disc_lib.reward(config))
+    update = jax.jit(learner.update)
+    state = learner.init(jax.random.PRNGKey(0))
+    demo_batch = batch.replace(final_obs={"object": jnp.asarray(reach_demos.obs["object"][:, 1:])})
+    before = float(reward(state, demo_batch).mean() - reward(state, batch).mean())
+    for i in range(6):
+        state, metrics = update(state, batch, jax.random.PRNGKey(i + 1))
+    assert float(metrics["disc_accuracy"]) > 0.9, metrics
+    r_demo, r_random = float(reward(state, demo_batch).mean()), float(reward(state, batch).mean())
+    assert r_demo > r_random + 1.0 and r_demo - r_random > before + 1.0, (before, r_demo, r_random)
+
+
+def test_discriminator_rejects_features_the_env_lacks(reach_demos):
+    config = disc_lib.DiscriminatorConfig(obs_keys=("pixels",))
+    with pytest.raises(ValueError, match="obs_keys.*not observations.*object"):
+        gail.demo_features(config, reach_demos)
+
+
+def test_hybrid_reward_endpoints_are_pure_rl_and_pure_gail(env, reach_demos):
+    dcfg = disc_lib.DiscriminatorConfig()
+    learner = disc_lib.make(dcfg, gail.demo_features(dcfg, reach_demos))
+    state = learner.init(jax.random.PRNGKey(0))
+    batch = _random_batch(env, 4, 20)
+    r_gail = disc_lib.reward(dcfg)(state, batch)
+    assert float(jnp.std(r_gail)) > 0
+    hybrid = lambda lam: gail.hybrid_reward(gail.GAILConfig(lam=lam, discriminator=dcfg))(state, batch)  # noqa: E731
+    np.testing.assert_array_equal(hybrid(0.0), batch.reward)
+    np.testing.assert_array_equal(hybrid(1.0), r_gail)
+    np.testing.assert_allclose(hybrid(0.3), 0.3 * r_gail + 0.7 * batch.reward, rtol=1e-6)
+
+
+def test_curriculum_draws_clusters_uniformly_and_own_resets_with_eps(env, reach_demos):
+    # FetchReach's "success" metric makes two clusters of very different sizes
+    pool = demos.curriculum_pool(reach_demos, "success")
+    assert pool.clusters == (0, 1) and len(pool.cluster) == 16 * 49
+    sizes = np.bincount(pool.cluster)
+    assert sizes.max() > 2 * sizes.min()
+    eps = 0.3
+    cur = wrappers.DemoCurriculum(env, reach_demos.starts(env), pool, eps)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4000)
+    picked = np.asarray(jax.jit(jax.vmap(lambda k: cur.demo_state(k)[1]))(keys))
+    freq = np.bincount(pool.cluster[picked], minlength=2) / len(picked)
+    np.testing.assert_allclose(freq, [0.5, 0.5], atol=0.03)  # uniform over clusters, not over states
+    states = jax.jit(jax.vmap(cur.reset))(keys[:600])
+    qpos = np.asarray(states.data.qpos)
+    from_demo = (qpos[:, None, :] == pool.qpos[None]).all(-1).any(-1)
+    assert abs((~from_demo).mean() - eps) < 0.06, (~from_demo).mean()
+    # a demo start is the recorded state with the episode's own goal
+    i = np.flatnonzero(from_demo)[0]
+    j = np.flatnonzero((pool.qpos == qpos[i]).all(-1))[0]
+    np.testing.assert_array_equal(np.asarray(states.obs["desired_goal"][i]), reach_demos.start["goal"][pool.episode[j]])
+    np.testing.assert_array_equal(np.asarray(states.data.qvel[i]), pool.qvel[j])
+
+
+def test_curriculum_rejects_bad_eps_and_old_demos(env, reach_demos):
+    pool = demos.curriculum_pool(reach_demos)
+    with pytest.raises(ValueError, match="eps"):
+        wrappers.DemoCurriculum(env, reach_demos.starts(env), pool, 1.5)
+    old = demos.Demos(reach_demos.env_id, reach_demos.start, reach_demos.obs, reach_demos.actions,
+                      reach_demos.rewards, reach_demos.success, reach_demos.metrics)
+    with pytest.raises(ValueError, match="collect them again"):
+        demos.curriculum_pool(old)
+
+
+def _gail_config(tmp_path, **train):
+    small = {**SMALL_PPO, "policy_obs_key": "state", "value_obs_key": "state"}
+    learner = {"num_demos": 12, "ppo": small, "discriminator": {"batch_size": 32, "updates_per_batch": 2}}
+    base = {"env_id": "FetchReach", "algo": "gail", "num_envs": 8, "iterations_per_chunk": 2, "total_steps": 640,
+            "eval_at_end": False}
+    return loops.make_config({**base, **train}, learner, {})
+
+
+def test_gail_run_resumes_exactly(tmp_path, monkeypatch):
+    monkeypatch.setenv("MJXRL_CACHE", str(tmp_path / "cache"))
+    cfg = _gail_config(tmp_path, total_steps=1280)  # 8 iterations of 160 = 4 chunks
+    straight = loops.train(cfg, out_dir=tmp_path / "a", verbose=False)
+    loops.train(cfg, out_dir=tmp_path / "b", verbose=False, stop_after_chunks=2)
+    assert checkpoint.latest_step(tmp_path / "b" / "checkpoints") == 4
+    resumed = loops.train(cfg, out_dir=tmp_path / "b", resume=True, verbose=False)
+    leaves = lambda s: jax.tree.leaves((s.learner, s.source))  # noqa: E731  policy, value, discriminator, normalisers, envs
+    for x, y in zip(leaves(straight.state), leaves(resumed.state), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert {"disc_loss", "disc_accuracy", "relabelled_reward_mean"} <= set(straight.metrics[-1])
