@@ -209,29 +209,44 @@ def _leaves(state):
 
 def test_killed_run_resumes_bit_identical(reach, tmp_path):
     """``mjxrl train --algo exploration`` killed with SIGKILL after its first checkpoint,
-    then resumed, ends with exactly the state and metrics of an uninterrupted run."""
+    then resumed, ends with exactly the state and metrics of an uninterrupted run. The
+    uninterrupted run trains alongside the killed and resumed ones (two processes: the two
+    CI cores), 6 iterations of one chunk each, a checkpoint and an evaluation per chunk."""
     sets = ["exploration.model_batches_per_episode=2", "exploration.model.hidden=32,32,32",
             "exploration.model.lstm_size=32", "exploration.train_demos=30", "exploration.eval_demos=30",
             "exploration.agent.num_updates_per_batch=1", "train.iterations_per_chunk=1", "train.eval_every_chunks=1"]
-    args = ["FetchReach", "--algo", "exploration", "--num-envs", "4", "--total-steps", "2000", "--impl", "native"]
+    iterations = 6
+    args = ["FetchReach", "--algo", "exploration", "--num-envs", "4", "--total-steps", str(200 * iterations),
+            "--impl", "native"]
     cli = [sys.executable, "-c", "import sys; from mjxrl.cli import main; sys.exit(main(sys.argv[1:]))", "train", *args]
     for kv in sets:
         cli += ["--set", kv]
-    straight = subprocess.run(cli + ["--out", str(tmp_path / "a"), "--quiet"], capture_output=True, text=True)
-    assert straight.returncode == 0, straight.stderr[-2000:]
-    proc = subprocess.Popen(cli + ["--out", str(tmp_path / "b"), "--quiet"], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    deadline = time.time() + 300
-    while checkpoint.latest_step(tmp_path / "b" / "checkpoints") is None and proc.poll() is None:
-        assert time.time() < deadline, "no checkpoint within 300 s"
-        time.sleep(0.2)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    killed_at = checkpoint.latest_step(tmp_path / "b" / "checkpoints")
-    assert killed_at is not None and killed_at < 10, "the run was killed before it finished"
-    resumed = subprocess.run(cli[:3] + ["train", "--resume", str(tmp_path / "b"), "--quiet"], capture_output=True,
-                             text=True)
-    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    with open(tmp_path / "straight.err", "w+") as straight_err:
+        straight = subprocess.Popen(cli + ["--out", str(tmp_path / "a"), "--quiet"], stdout=subprocess.DEVNULL,
+                                    stderr=straight_err)
+        proc = None
+        try:
+            proc = subprocess.Popen(cli + ["--out", str(tmp_path / "b"), "--quiet"], stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.DEVNULL)
+            deadline = time.time() + 600
+            while checkpoint.latest_step(tmp_path / "b" / "checkpoints") is None and proc.poll() is None:
+                assert time.time() < deadline, "no checkpoint within 600 s"
+                time.sleep(0.2)
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait()
+            killed_at = checkpoint.latest_step(tmp_path / "b" / "checkpoints")
+            assert killed_at is not None and killed_at < iterations, "the run was killed before it finished"
+            resumed = subprocess.run(cli[:3] + ["train", "--resume", str(tmp_path / "b"), "--quiet"],
+                                     capture_output=True, text=True)
+            assert resumed.returncode == 0, resumed.stderr[-2000:]
+            straight.wait(timeout=600)
+        finally:  # no process outlives a failed assertion
+            for p in (straight, proc):
+                if p is not None and p.poll() is None:
+                    p.kill()
+                    p.wait()
+        straight_err.seek(0)
+        assert straight.returncode == 0, straight_err.read()[-2000:]
     setup_a, state_a = loops.load_run(tmp_path / "a")
     _, state_b = loops.load_run(tmp_path / "b")
     for x, y in zip(_leaves(state_a), _leaves(state_b)):

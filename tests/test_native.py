@@ -216,10 +216,13 @@ def test_native_divergence_is_reported_as_nan():
 
 
 def test_set_state_updates_derived_fields():
+    # jitted: MJX's reset and forward dispatched op by op take about a minute on a CPU (the
+    # eager native set_state runs in test_native_divergence_is_reported_as_nan)
     for impl in ("native", "jax"):
         env = mjxrl.make("PointMassEasy", impl=impl, **SMALL_ENV)
-        data = env.reset(jax.random.key(0)).data
-        data = physics.set_state(env.physics, data, qpos=jnp.array([0.1, -0.2]), time=jnp.zeros(()))
+        data = jax.jit(env.reset)(jax.random.key(0)).data
+        data = jax.jit(lambda d, env=env: physics.set_state(env.physics, d, qpos=jnp.array([0.1, -0.2]),
+                                                            time=jnp.zeros(())))(data)
         mass = env.physics.mj_model.geom("pointmass").id
         np.testing.assert_allclose(np.asarray(data.geom_xpos[mass, :2]), [0.1, -0.2], atol=1e-6)
         assert float(data.time) == 0.0

@@ -44,6 +44,24 @@ def _long_run(out: pathlib.Path, steps: int = PER_ITERATION * 2000) -> list[str]
     return args
 
 
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> pathlib.Path:
+    """One finished ``small_run_args`` run (iterations 2 and 4, a checkpoint each), trained once
+    for the module; tests that start from a finished run copy it (:func:`_copy_run`) instead of
+    training their own. Training itself is checked here and in the stale-lock test."""
+    out = tmp_path_factory.mktemp("finished") / "run"
+    assert cli.main(small_run_args(out)) == 0
+    assert _iterations(out) == [2, 4] and checkpoint.all_steps(out / "checkpoints") == [2, 4]
+    assert not (out / run_folder.LOCK_NAME).exists()
+    return out
+
+
+def _copy_run(finished: pathlib.Path, out: pathlib.Path) -> pathlib.Path:
+    """A private copy of the module's finished run at ``out`` (``out`` may exist, empty)."""
+    shutil.copytree(finished, out, dirs_exist_ok=True)
+    return out
+
+
 def _wait_for(predicate, proc: subprocess.Popen, what: str, timeout: float = 240) -> None:
     deadline = time.time() + timeout
     while not predicate():
@@ -116,11 +134,10 @@ def _orbax_enospc(self, *args, **kwargs):
 
 
 @pytest.mark.parametrize("where", ["metrics", "checkpoint"])
-def test_a_failed_write_is_one_line_and_loses_nothing(tmp_path, monkeypatch, capfd, where):
+def test_a_failed_write_is_one_line_and_loses_nothing(tmp_path, monkeypatch, capfd, where, finished_run):
     """A full disk injected at the metrics write (``os.replace`` in :mod:`mjxrl.files`) or inside
     orbax's save, after a first checkpoint. The real-disk version is the tmpfs test below."""
-    out = tmp_path / "run"
-    assert cli.main(small_run_args(out)) == 0
+    out = _copy_run(finished_run, tmp_path / "run")
     csv_before = (out / "metrics.csv").read_bytes()
     with monkeypatch.context() as m:
         if where == "metrics":  # the first chunk's row after the resume (the first write rewrites the old rows)
@@ -158,14 +175,13 @@ def _mount_tmpfs(path: pathlib.Path, size: str) -> bool:
                           capture_output=True).returncode == 0
 
 
-def test_a_full_disk_is_one_line_and_loses_nothing(tmp_path):
+def test_a_full_disk_is_one_line_and_loses_nothing(tmp_path, finished_run):
     """A real full disk: a small tmpfs (needs root; the injected test above covers the rest)."""
     disk = tmp_path / "disk"
     if not _mount_tmpfs(disk, "16m"):
         pytest.skip("cannot mount a tmpfs here (not root); the injected-error test covers the same paths")
     try:
-        out = disk / "run"
-        assert cli.main(small_run_args(out)) == 0
+        out = _copy_run(finished_run, disk / "run")
         filler = disk / "filler"
         with open(filler, "wb") as f:  # fill the disk to the last byte
             try:
@@ -195,9 +211,8 @@ def _damage(step_dir: pathlib.Path) -> None:
         f.write(np.random.default_rng(0).bytes(256))
 
 
-def test_a_damaged_checkpoint_is_detected_and_the_newest_intact_one_used(tmp_path, capsys):
-    out = tmp_path / "run"
-    assert cli.main(small_run_args(out)) == 0
+def test_a_damaged_checkpoint_is_detected_and_the_newest_intact_one_used(tmp_path, capsys, finished_run):
+    out = _copy_run(finished_run, tmp_path / "run")
     _damage(out / "checkpoints" / "4")
     setup, state = loops.load_run(out)  # eval path: falls back to 2, says so
     assert "checkpoint 4 in" in capsys.readouterr().err and int(state.iteration) == 2
@@ -228,12 +243,12 @@ def test_write_atomic_keeps_the_old_file_on_failure(tmp_path, monkeypatch):
     assert json.loads(path.read_text()) == {"a": 1} and os.listdir(tmp_path) == ["a.json"]
 
 
-def test_small_cli_promises(tmp_path, capsys):
+def test_small_cli_promises(tmp_path, capsys, finished_run):
     out = tmp_path / "run"
     assert cli.main(_long_run(out, 100)) == cli.EXIT_USAGE
     assert "train.total_steps 100 is less than one iteration (160 env steps" in capsys.readouterr().err
     assert not out.exists() or not any(out.iterdir()), "a refused run writes nothing"
-    assert cli.main(small_run_args(out)) == 0
+    _copy_run(finished_run, out)  # as `train` into this (absent) folder leaves it: the fixture is that train
     assert cli.main(["train", "--resume", str(out), "--quiet"]) == 0
     assert f"the run in {out} is already complete (640 env steps" in capsys.readouterr().err
     assert _iterations(out) == [2, 4]
