@@ -250,7 +250,11 @@ def _model_digest(env) -> str:
     buf = np.empty(mujoco.mj_sizeModel(m), np.uint8)
     mujoco.mj_saveModel(m, None, buf)
     h = hashlib.sha256(buf.tobytes())
-    h.update(f"{HAND_TABLES_VERSION}:{env.episode_length}:{np.asarray(env.initial_qpos).tobytes().hex()}:{mujoco.__version__}".encode())
+    start = getattr(env, "initial_qpos", None)  # Fetch, HandReach
+    start = getattr(env, "start_qpos", None) if start is None else start  # Jaco
+    if start is None:
+        raise ValueError(f"{type(env).__name__} has no initial_qpos or start_qpos to key its expert data by")
+    h.update(f"{HAND_TABLES_VERSION}:{env.episode_length}:{np.asarray(start).tobytes().hex()}:{mujoco.__version__}".encode())
     return h.hexdigest()[:16]
 
 

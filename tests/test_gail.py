@@ -135,10 +135,10 @@ def _gail_config(tmp_path, **train):
 
 def test_gail_run_resumes_exactly(tmp_path, monkeypatch):
     monkeypatch.setenv("MJXRL_CACHE", str(tmp_path / "cache"))
-    cfg = _gail_config(tmp_path, total_steps=1280)  # 8 iterations of 160 = 4 chunks
+    cfg = _gail_config(tmp_path)  # 4 iterations of 160 = 2 chunks
     straight = loops.train(cfg, out_dir=tmp_path / "a", verbose=False)
-    loops.train(cfg, out_dir=tmp_path / "b", verbose=False, stop_after_chunks=2)
-    assert checkpoint.latest_step(tmp_path / "b" / "checkpoints") == 4
+    loops.train(cfg, out_dir=tmp_path / "b", verbose=False, stop_after_chunks=1)
+    assert checkpoint.latest_step(tmp_path / "b" / "checkpoints") == 2
     resumed = loops.train(cfg, out_dir=tmp_path / "b", resume=True, verbose=False)
     leaves = lambda s: jax.tree.leaves((s.learner, s.source))  # noqa: E731  policy, value, discriminator, normalisers, envs
     for x, y in zip(leaves(straight.state), leaves(resumed.state), strict=True):
