@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import mjxrl
-from mjxrl import checkpoint, demos, loops, rollout, wrappers
+from mjxrl import checkpoint, demos, experts, loops, rollout, wrappers
 from mjxrl.algos import gail
 from mjxrl.algos.gail import discriminator as disc_lib
 
@@ -144,3 +144,20 @@ def test_gail_run_resumes_exactly(tmp_path, monkeypatch):
     for x, y in zip(leaves(straight.state), leaves(resumed.state), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert {"disc_loss", "disc_accuracy", "relabelled_reward_mean"} <= set(straight.metrics[-1])
+
+
+def test_jaco_curriculum_starts_from_each_stage_exactly():
+    env = mjxrl.make("JacoLift", impl="native", pixels=False)
+    experts.version(env)  # expert data of the Jaco tasks is keyed by their start
+    data, _ = demos.collect(env, "JacoLift", 4, seed=0, batch=4, verbose=False)
+    assert data.physics["qpos"].shape[:2] == (4, 101)
+    pool = demos.curriculum_pool(data)
+    assert set(pool.clusters) == {0, 1, 2}  # initial, reach, lift: the expert passes every stage
+    cur = wrappers.DemoCurriculum(env, data.starts(env), pool, eps=0.0)
+    keys = jax.random.split(jax.random.PRNGKey(0), 24)
+    states, picked = jax.jit(jax.vmap(lambda k: (cur.reset(k), cur.demo_state(jax.random.split(k, 3)[1])[1])))(keys)
+    picked = np.asarray(picked)
+    np.testing.assert_array_equal(np.asarray(states.data.qpos), pool.qpos[picked])
+    # the reset's stage (computed from the physical state) is the label the demo recorded for it
+    np.testing.assert_array_equal(np.asarray(states.metrics["stage"]), pool.cluster[picked])
+    assert len(set(pool.cluster[picked])) == 3
