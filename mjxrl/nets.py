@@ -7,6 +7,7 @@ from typing import Callable, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "tanh": jnp.tanh,
@@ -77,10 +78,20 @@ class LSTMPolicyCore(nn.Module):
 MIN_STD = 1e-3
 
 
-def gaussian_params(out: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Split a head output into (mean, std) with a softplus std floor."""
+def gaussian_params(out: jax.Array, init_std: float = 0.0) -> tuple[jax.Array, jax.Array]:
+    """Split a head output into (mean, std) with a softplus std floor; with ``init_std`` > 0
+    the scale is shifted so that a zero output (a freshly initialised head) gives that std."""
     mean, scale = jnp.split(out, 2, axis=-1)
+    if init_std > 0:
+        scale = scale + std_shift(init_std)
     return mean, jax.nn.softplus(scale) + MIN_STD
+
+
+def std_shift(init_std: float) -> float:
+    """The pre-softplus offset that maps a zero scale output to ``init_std``."""
+    if init_std <= MIN_STD:
+        raise ValueError(f"init_std must be > {MIN_STD} (the std floor), got {init_std}")
+    return float(np.log(np.expm1(init_std - MIN_STD)))
 
 
 def gaussian_log_prob(x: jax.Array, mean: jax.Array, std: jax.Array) -> jax.Array:

@@ -161,3 +161,16 @@ def test_jaco_curriculum_starts_from_each_stage_exactly():
     # the reset's stage (computed from the physical state) is the label the demo recorded for it
     np.testing.assert_array_equal(np.asarray(states.metrics["stage"]), pool.cluster[picked])
     assert len(set(pool.cluster[picked])) == 3
+
+
+def test_policy_initial_std_is_the_papers():
+    from mjxrl.algos import ppo
+    from mjxrl.algos.ppo import networks
+
+    config = gail.GAILConfig().ppo
+    state = ppo.make(config, {"state": (5,)}, 3).init(jax.random.PRNGKey(0))
+    _, (_, std) = networks.policy_step(state.params["policy"], state.normalizer, config, 3, None,
+                                       {"state": jnp.ones((2, 5))}, None)
+    np.testing.assert_allclose(std, np.exp(-1.0), rtol=0.03)  # exp(-1), up to the head's small initial weights
+    with pytest.raises(ValueError, match="init_std"):
+        ppo.PPOConfig(init_std=1e-4).validate()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from mjxrl.algos.gail.discriminator import DiscriminatorConfig
 from mjxrl.algos.ppo import PPOConfig
@@ -26,7 +27,8 @@ class GAILConfig:
     num_demos: int = 100
     demo_seed: int = 0
     discriminator: DiscriminatorConfig = DiscriminatorConfig()
-    ppo: PPOConfig = PPOConfig()
+    # the paper's initial policy std exp(-1) (exp(-3) for clearing: set gail.ppo.init_std)
+    ppo: PPOConfig = dataclasses.field(default_factory=lambda: PPOConfig(init_std=math.exp(-1)))
 
     def validate(self) -> None:
         """Raise ``ValueError`` on values that cannot work."""

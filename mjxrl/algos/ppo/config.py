@@ -51,6 +51,8 @@ class PPOConfig:
     recurrent: bool = False
     lstm_size: int = 64
     action_squash: Literal["tanh", "clip"] = "tanh"
+    # the policy's initial action std (pre-squash); 0: softplus(0) ~ 0.69, the head's default
+    init_std: float = 0.0
     policy_obs_key: str = "state"
     value_obs_key: str = "state"
     # matmul precision of the learner's networks (acting and updating): "highest" is float32;
@@ -84,6 +86,8 @@ class PPOConfig:
         if self.learning_rate <= 0:
             raise ValueError(f"ppo.learning_rate must be > 0, got {self.learning_rate}")
         nets.activation(self.activation)
+        if self.init_std and self.init_std <= nets.MIN_STD:
+            raise ValueError(f"ppo.init_std must be 0 (the head's default) or > {nets.MIN_STD}, got {self.init_std}")
         if self.advantages not in ("batch", "minibatch"):
             raise ValueError(f"ppo.advantages must be 'batch' or 'minibatch', got {self.advantages!r}")
         if self.compute_dtype not in ("float32", "bfloat16"):

@@ -54,7 +54,7 @@ def policy_step(params, normalizer, config: PPOConfig, action_size: int, carry, 
         carry, out = module.apply(params, carry, x, reset)
     else:
         out = module.apply(params, x)
-    return carry, nets.gaussian_params(out)
+    return carry, nets.gaussian_params(out, config.init_std)
 
 
 def value(params, normalizer, config: PPOConfig, obs) -> jax.Array:
