@@ -73,6 +73,52 @@ class LSTMPolicyCore(nn.Module):
         return (z, z)
 
 
+class PixelEncoder(nn.Module):
+    """Zhu et al. (2018)'s visual encoder: uint8 pixels ``[..., H, W, C]`` scaled to [0, 1],
+    conv 16 8x8 stride 4, conv 32 4x4 stride 2, a fully connected layer of ``features``."""
+
+    features: int = 128
+    act: str = "tanh"
+
+    @nn.compact
+    def __call__(self, pixels: jax.Array) -> jax.Array:
+        f = activation(self.act)
+        lead = pixels.shape[:-3]
+        x = pixels.reshape((-1,) + pixels.shape[-3:]).astype(jnp.float32) / 255.0
+        x = f(nn.Conv(16, (8, 8), strides=(4, 4), padding="VALID")(x))
+        x = f(nn.Conv(32, (4, 4), strides=(2, 2), padding="VALID")(x))
+        x = f(nn.Dense(self.features)(x.reshape(x.shape[0], -1)))
+        return x.reshape(lead + (self.features,))
+
+
+class VisuomotorCore(nn.Module):
+    """Pixels through :class:`PixelEncoder` and proprioception through an MLP, concatenated
+    into an LSTM, then a linear head (Zhu et al. 2018); one time step, carry explicit.
+
+    ``x`` is ``(pixels, proprio)``; ``reset`` (bool) zeroes the carry before the step.
+    """
+
+    hidden: Sequence[int]
+    lstm_size: int
+    out: int
+    act: str = "tanh"
+    pixel_features: int = 128
+
+    @nn.compact
+    def __call__(self, carry, x, reset: jax.Array):
+        pixels, proprio = x
+        f = activation(self.act)
+        seen = PixelEncoder(self.pixel_features, self.act)(pixels)
+        for width in self.hidden:
+            proprio = f(nn.Dense(width, kernel_init=nn.initializers.lecun_uniform())(proprio))
+        h = jnp.concatenate([seen, proprio], axis=-1)
+        keep = (~reset)[..., None].astype(h.dtype)
+        carry = jax.tree.map(lambda c: c * keep, carry)
+        carry, y = nn.OptimizedLSTMCell(self.lstm_size)(carry, h)
+        init = nn.initializers.variance_scaling(0.01, "fan_avg", "uniform")
+        return carry, nn.Dense(self.out, kernel_init=init)(y)
+
+
 # --- squashed Gaussian ------------------------------------------------------------
 
 MIN_STD = 1e-3

@@ -10,6 +10,7 @@ import pytest
 
 import mjxrl
 from mjxrl import checkpoint, demos, experts, loops, rollout, wrappers
+from mjxrl import learner as learner_lib
 from mjxrl.algos import gail
 from mjxrl.algos.gail import discriminator as disc_lib
 
@@ -174,3 +175,50 @@ def test_policy_initial_std_is_the_papers():
     np.testing.assert_allclose(std, np.exp(-1.0), rtol=0.03)  # exp(-1), up to the head's small initial weights
     with pytest.raises(ValueError, match="init_std"):
         ppo.PPOConfig(init_std=1e-4).validate()
+
+
+def test_visuomotor_policy_shapes_carry_resets_and_update():
+    from mjxrl import nets
+    from mjxrl.algos import ppo
+
+    config = ppo.PPOConfig(policy_pixels_key="pixels", policy_obs_key="proprio", value_obs_key="state",
+                           recurrent=True, lstm_size=100, policy_hidden=(32,), value_hidden=(32,), unroll_length=4,
+                           batch_size=2, num_minibatches=1, num_updates_per_batch=1, activation="tanh")
+    spec = {"pixels": (64, 64, 3), "proprio": (24,), "state": (30,)}
+    learner = ppo.make(config, spec, 9)
+    state = learner.init(jax.random.PRNGKey(0))
+    encoder = nets.PixelEncoder().init(jax.random.PRNGKey(0), jnp.zeros((64, 64, 3), jnp.uint8))
+    assert encoder["params"]["Conv_0"]["kernel"].shape == (8, 8, 3, 16)
+    assert encoder["params"]["Conv_1"]["kernel"].shape == (4, 4, 16, 32)
+    assert encoder["params"]["Dense_0"]["kernel"].shape == (6 * 6 * 32, 128)
+
+    rng = np.random.default_rng(0)
+    obs = lambda n: {"pixels": jnp.asarray(rng.integers(0, 256, (n, 64, 64, 3)), jnp.uint8),  # noqa: E731
+                     "proprio": jnp.asarray(rng.normal(size=(n, 24)), jnp.float32),
+                     "state": jnp.asarray(rng.normal(size=(n, 30)), jnp.float32)}
+    o = obs(2)
+    carry0 = learner.initial_carry((2,))
+    act = jax.jit(learner.act, static_argnums=4)
+    action, extras, carry1 = act(state, o, carry0, jax.random.PRNGKey(1), True)
+    assert action.shape == (2, 9) and carry1[0].shape == (2, 100)
+    assert float(jnp.abs(carry1[1]).sum()) > 0
+    # pixels reach the action: another frame, another action
+    other = dict(o, pixels=255 - o["pixels"])
+    assert not np.allclose(act(state, other, carry0, jax.random.PRNGKey(1), True)[0], action)
+    # resetting the carry where an episode starts gives the fresh episode's action
+    reset = learner_lib.reset_carry(learner, carry1, jnp.array([True, False]))
+    np.testing.assert_array_equal(reset[1][0], 0.0)
+    np.testing.assert_array_equal(reset[1][1], carry1[1][1])
+
+    steps = [obs(2) for _ in range(5)]
+    seq = lambda xs: jax.tree.map(lambda *a: jnp.stack(a, 1), *xs)  # noqa: E731  [S, T]
+    acts = [act(state, s, carry0, jax.random.PRNGKey(i), False) for i, s in enumerate(steps[:4])]
+    batch = rollout.Transition(obs=seq(steps[:4]), action=jnp.stack([a[0] for a in acts], 1),
+                               extras=seq([a[1] for a in acts]), reward=jnp.ones((2, 4)),
+                               terminated=jnp.zeros((2, 4), bool), truncated=jnp.zeros((2, 4), bool),
+                               final_obs=seq(steps[1:]), reset=jnp.zeros((2, 4), bool).at[:, 0].set(True),
+                               carry0=carry0)
+    new, metrics = jax.jit(learner.update)(state, batch, jax.random.PRNGKey(2))
+    assert np.isfinite(float(metrics["policy_loss"]))
+    moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), new.params["policy"], state.params["policy"])
+    assert moved["params"]["PixelEncoder_0"]["Conv_0"]["kernel"] > 0  # the CNN is trained through the LSTM

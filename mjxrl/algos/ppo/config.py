@@ -54,6 +54,10 @@ class PPOConfig:
     # the policy's initial action std (pre-squash); 0: softplus(0) ~ 0.69, the head's default
     init_std: float = 0.0
     policy_obs_key: str = "state"
+    # a pixel observation key (e.g. "pixels"): the policy is then visuomotor (nets.VisuomotorCore:
+    # a CNN on these pixels and an MLP on policy_obs_key, e.g. "proprio", into the LSTM);
+    # needs recurrent=True; the value still reads value_obs_key (e.g. the physical "state")
+    policy_pixels_key: str = ""
     value_obs_key: str = "state"
     # matmul precision of the learner's networks (acting and updating): "highest" is float32;
     # "high" lets GPUs use TF32 tensor cores (about 3x faster matmuls, 10-bit mantissa inputs),
@@ -86,6 +90,9 @@ class PPOConfig:
         if self.learning_rate <= 0:
             raise ValueError(f"ppo.learning_rate must be > 0, got {self.learning_rate}")
         nets.activation(self.activation)
+        if self.policy_pixels_key and not self.recurrent:
+            raise ValueError("ppo.policy_pixels_key needs ppo.recurrent=true (pixels and proprioception meet in "
+                             "the LSTM, as Zhu et al.'s policy)")
         if self.init_std and self.init_std <= nets.MIN_STD:
             raise ValueError(f"ppo.init_std must be 0 (the head's default) or > {nets.MIN_STD}, got {self.init_std}")
         if self.advantages not in ("batch", "minibatch"):

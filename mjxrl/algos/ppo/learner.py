@@ -104,10 +104,10 @@ def make(
     config.validate()
     shapes = _shapes(obs_spec)
     if isinstance(shapes, dict):
-        for k in {config.policy_obs_key, config.value_obs_key}:
+        for k in {config.policy_obs_key, config.value_obs_key} | ({config.policy_pixels_key} - {""}):
             if k not in shapes:
                 raise ValueError(f"observation key {k!r} not produced by the env; available: {', '.join(shapes)} "
-                                 f"(set ppo.policy_obs_key / ppo.value_obs_key)")
+                                 f"(set ppo.policy_obs_key / ppo.value_obs_key / ppo.policy_pixels_key)")
         norm_spec: Any = {k: jax.ShapeDtypeStruct(s, jnp.float32) for k, s in shapes.items() if len(s) == 1}
     else:
         norm_spec = jax.ShapeDtypeStruct(shapes, jnp.float32)

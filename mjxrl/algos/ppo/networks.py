@@ -20,6 +20,8 @@ def select(obs: Any, key: str) -> Any:
 
 def policy_module(config: PPOConfig, action_size: int):
     """The policy network: mean and pre-softplus scale of each action dimension."""
+    if config.policy_pixels_key:
+        return nets.VisuomotorCore(config.policy_hidden, config.lstm_size, 2 * action_size, config.activation)
     if config.recurrent:
         return nets.LSTMPolicyCore(config.policy_hidden, config.lstm_size, 2 * action_size, config.activation)
     return nets.MLP(config.policy_hidden, 2 * action_size, config.activation, last_scale=0.01,
@@ -49,6 +51,8 @@ def normalise(normalizer, config: PPOConfig, x: jax.Array, key: str) -> jax.Arra
 def policy_step(params, normalizer, config: PPOConfig, action_size: int, carry, obs, reset):
     """One policy step: ``(carry, (mean, std))`` of the pre-squash Gaussian."""
     x = normalise(normalizer, config, select(obs, config.policy_obs_key), config.policy_obs_key)
+    if config.policy_pixels_key:  # raw uint8 pixels: the encoder scales them
+        x = (obs[config.policy_pixels_key], x)
     module = policy_module(config, action_size)
     if config.recurrent:
         carry, out = module.apply(params, carry, x, reset)
@@ -83,6 +87,8 @@ def init_params(k_pi: jax.Array, k_v: jax.Array, config: PPOConfig, obs_shapes: 
     """Fresh policy (``k_pi``) and value (``k_v``) parameters for observations of ``obs_shapes``
     (a dict of shapes, or one shape for flat observations)."""
     pi_obs = jnp.zeros(select(obs_shapes, config.policy_obs_key))
+    if config.policy_pixels_key:
+        pi_obs = (jnp.zeros(obs_shapes[config.policy_pixels_key], jnp.uint8), pi_obs)
     module = policy_module(config, action_size)
     if config.recurrent:
         pi_params = module.init(k_pi, initial_carry(config, ()), pi_obs, jnp.zeros((), bool))
