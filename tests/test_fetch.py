@@ -50,7 +50,8 @@ def test_spec_constants(envs):
         assert m.nu == (2 if name == "FetchPickAndPlace" else 0)
         size = 10 if name == "FetchReach" else 25
         shapes = env.observation_shapes()
-        assert shapes == {"state": (size + 3,), "observation": (size,), "achieved_goal": (3,), "desired_goal": (3,)}
+        assert shapes == {"state": (size + 3,), "observation": (size,), "achieved_goal": (3,), "desired_goal": (3,),
+                          "object": (3 if name == "FetchReach" else 6,)}
     t = fetch.TASKS
     assert [t[n].block_gripper for n in TASKS] == [True, True, False, True]
     assert t["FetchSlide"].target_offset == (0.4, 0.0, 0.0) and t["FetchSlide"].target_range == 0.3
@@ -98,6 +99,8 @@ def test_observation_meaning(envs, name):
     achieved = d.site("robot0:grip" if name == "FetchReach" else "object0").xpos
     np.testing.assert_allclose(state.obs["achieved_goal"], achieved, atol=1e-5)
     np.testing.assert_array_equal(state.obs["state"], np.concatenate([state.obs["observation"], state.obs["desired_goal"]]))
+    offsets = [achieved - np.asarray(state.obs["desired_goal"])] + ([] if name == "FetchReach" else [achieved - grip])
+    np.testing.assert_allclose(state.obs["object"], np.concatenate(offsets), atol=1e-5)
     if name != "FetchPickAndPlace":
         assert np.all(np.asarray(state.obs["observation"])[[3, 4] if name == "FetchReach" else [9, 10]] == 0), "fingers pinned"
 
