@@ -216,7 +216,8 @@ def test_a_damaged_checkpoint_is_detected_and_the_newest_intact_one_used(tmp_pat
     _damage(out / "checkpoints" / "4")
     setup, state = loops.load_run(out)  # eval path: falls back to 2, says so
     assert "checkpoint 4 in" in capsys.readouterr().err and int(state.iteration) == 2
-    with pytest.raises(checkpoint.CheckpointError, match="checkpoint 4 .* is corrupt .*does not match its checksum"):
+    # bytes changed in stored (compressed) data fail either the checksum or the decompression
+    with pytest.raises(checkpoint.CheckpointError, match="checkpoint 4 in .* is corrupt"):
         checkpoint.restore(out / "checkpoints", state)
     assert cli.main(["eval", str(out), "--episodes", "2"]) == 0
     assert "using checkpoint 2 instead" in capsys.readouterr().err
@@ -228,6 +229,21 @@ def test_a_damaged_checkpoint_is_detected_and_the_newest_intact_one_used(tmp_pat
         _damage(out / "checkpoints" / str(step))
     assert cli.main(["eval", str(out)]) == cli.EXIT_FAILED
     assert "every checkpoint in" in capsys.readouterr().err
+
+
+def test_content_that_does_not_match_its_checksum_is_refused(tmp_path, monkeypatch):
+    state = {"w": np.arange(1000, dtype=np.float32), "b": np.ones(3, np.int32)}
+    checkpoint.save(tmp_path, 1, state, {"iteration": 1})
+    restored, _ = checkpoint.restore(tmp_path, state)
+    np.testing.assert_array_equal(restored["w"], state["w"])
+    # the stored content no longer matching its recorded checksum (silently altered data)
+    monkeypatch.setattr(checkpoint, "checksum", lambda flat: "0" * 64)
+    checkpoint.save(tmp_path, 2, state, {"iteration": 2})
+    monkeypatch.undo()
+    with pytest.raises(checkpoint.CheckpointError, match="checkpoint 2 in .* is corrupt .*does not match its checksum"):
+        checkpoint.restore(tmp_path, state)
+    restored, meta = checkpoint.restore(tmp_path, state, fallback=True)
+    assert meta["iteration"] == 1 and meta["skipped"][0][0] == 2
 
 
 def test_write_atomic_keeps_the_old_file_on_failure(tmp_path, monkeypatch):
