@@ -109,3 +109,27 @@ def test_bfloat16_compute_rejects_recurrent_policies():
         ppo.PPOConfig(recurrent=True, compute_dtype="bfloat16").validate()
     with pytest.raises(ValueError, match="float32"):
         ppo.PPOConfig(compute_dtype="float16").validate()
+
+
+def test_value_learning_rate_scales_only_the_value_networks_steps():
+    """``ppo.value_learning_rate`` (Zhu et al.'s 1e-3 value / 1e-4 policy): Adam is elementwise,
+    so the policy moves exactly as with one shared rate and the value moves by the ratio."""
+    import jax
+
+    batch = _random_batch(jax.random.key(3))
+    base = dict(batch_size=8, num_minibatches=1, num_updates_per_batch=2, policy_hidden=(8,), value_hidden=(8,),
+                learning_rate=1e-4, advantages="batch", max_grad_norm=0.0)  # nothing else couples the two networks
+    for flat in (True, False):
+        steps = {}
+        for value_lr in (0.0, 1e-3):
+            learner = ppo.make(ppo.PPOConfig(**base | {"value_learning_rate": value_lr, "flat_optimizer": flat}),
+                               {"state": (3,)}, 2)
+            state = learner.init(jax.random.key(0))
+            new, _ = learner.update(state, batch, jax.random.key(5))
+            steps[value_lr] = {k: jax.flatten_util.ravel_pytree(new.params[k])[0]
+                               - jax.flatten_util.ravel_pytree(state.params[k])[0] for k in ("policy", "value")}
+        np.testing.assert_allclose(steps[1e-3]["policy"], steps[0.0]["policy"], rtol=1e-5, atol=1e-9)
+        assert float(jnp.abs(steps[0.0]["value"]).max()) > 0
+        # the first Adam step is lr * sign(g); the second differs from 10x only through the new gradients
+        ratio = float(jnp.linalg.norm(steps[1e-3]["value"]) / jnp.linalg.norm(steps[0.0]["value"]))
+        assert 5.0 < ratio < 12.0, ratio

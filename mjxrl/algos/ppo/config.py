@@ -22,6 +22,9 @@ class PPOConfig:
     num_minibatches: int = 8  # minibatches per epoch: an update batch is batch_size x num_minibatches sequences
     num_updates_per_batch: int = 4
     learning_rate: float = 1e-3
+    # the value network's learning rate; 0: learning_rate (one rate for both). Zhu et al. 2018
+    # train the policy at 1e-4 and the value at 1e-3 (the same schedule scales both)
+    value_learning_rate: float = 0.0
     lr_schedule: Literal["constant", "linear"] = "constant"
     # PPO updates (iterations) over which the linear schedule decays to 0; 0: the run's length
     schedule_updates: int = 0
@@ -89,6 +92,8 @@ class PPOConfig:
             raise ValueError(f"ppo.gae_lambda must be in [0, 1], got {self.gae_lambda}")
         if self.learning_rate <= 0:
             raise ValueError(f"ppo.learning_rate must be > 0, got {self.learning_rate}")
+        if self.value_learning_rate < 0:
+            raise ValueError(f"ppo.value_learning_rate must be >= 0 (0: ppo.learning_rate), got {self.value_learning_rate}")
         nets.activation(self.activation)
         if self.policy_pixels_key and not self.recurrent:
             raise ValueError("ppo.policy_pixels_key needs ppo.recurrent=true (pixels and proprioception meet in "

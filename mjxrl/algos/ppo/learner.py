@@ -62,12 +62,31 @@ def learning_rate(config: PPOConfig, total_updates: int = 0) -> Any:
     return optax.linear_schedule(config.learning_rate, 0.0, steps)
 
 
-def optimizer(config: PPOConfig, total_updates: int = 0) -> optax.GradientTransformation:
-    """Adam with optional global-norm clipping and the learning rate of :func:`learning_rate`."""
+def optimizer(config: PPOConfig, total_updates: int = 0, rate_scale: Any = None) -> optax.GradientTransformation:
+    """Adam with optional global-norm clipping and the learning rate of :func:`learning_rate`.
+
+    ``rate_scale`` (optional, shaped like the optimised parameters) multiplies each
+    parameter's step: per-network learning rates (:func:`rate_scale`)."""
     chain = [optax.adam(learning_rate(config, total_updates))]
     if config.max_grad_norm > 0:
         chain.insert(0, optax.clip_by_global_norm(config.max_grad_norm))
+    if rate_scale is not None:
+        chain.append(optax.stateless(lambda updates, params=None: jax.tree.map(jnp.multiply, updates, rate_scale)))
     return optax.chain(*chain)
+
+
+def rate_scale(config: PPOConfig, shapes: Any, action_size: int) -> Any:
+    """Each parameter's learning rate over ``learning_rate`` (1 for the policy, ``value_learning_rate /
+    learning_rate`` for the value), shaped as the optimiser sees the parameters (one flat vector
+    with ``flat_optimizer``); ``None`` when both networks share one rate."""
+    if not config.value_learning_rate or config.value_learning_rate == config.learning_rate:
+        return None
+    tree = jax.eval_shape(lambda: networks.init_params(jax.random.PRNGKey(0), jax.random.PRNGKey(1), config, shapes,
+                                                       action_size))
+    ratio = config.value_learning_rate / config.learning_rate
+    scale = {"policy": jax.tree.map(lambda s: jnp.ones(s.shape, s.dtype), tree["policy"]),
+             "value": jax.tree.map(lambda s: jnp.full(s.shape, ratio, s.dtype), tree["value"])}
+    return ravel_pytree(scale)[0] if config.flat_optimizer else scale
 
 
 def _shapes(obs_spec: Any) -> Any:
@@ -111,7 +130,7 @@ def make(
         norm_spec: Any = {k: jax.ShapeDtypeStruct(s, jnp.float32) for k, s in shapes.items() if len(s) == 1}
     else:
         norm_spec = jax.ShapeDtypeStruct(shapes, jnp.float32)
-    opt = optimizer(config, total_updates)
+    opt = optimizer(config, total_updates, rate_scale(config, shapes, action_size))
 
     def init(key: jax.Array) -> PPOState:
         k_pi, k_v = jax.random.split(key)
