@@ -31,17 +31,17 @@ import argparse
 import dataclasses
 import json
 import pathlib
-import sys
 import time
 from typing import Any
 
-import jax
 import numpy as np
 
 from mjxrl import checkpoint, files, loops
 from mjxrl import config as config_lib
 from mjxrl.algos import exploration as ae
 from mjxrl.algos import inverse_dynamics as idm
+
+from experiments import common
 
 TASKS = ("FetchReach", "FetchPush", "FetchPickAndPlace", "FetchSlide", "HandReach")
 EXPERIMENTS = ("fig2", "fig3", "fig4", "fig5")
@@ -92,24 +92,6 @@ def run_config(task: str, cfg: ae.ExplorationConfig, budget: Budget, devices: in
     return loops.make_config(train, config_lib.to_dict(cfg))
 
 
-def curves(run_dir: pathlib.Path, seeds: int) -> tuple[list[int], np.ndarray]:
-    """(samples, success (seeds, evals)) from a run folder's ``metrics.csv``."""
-    import csv
-
-    with (run_dir / "metrics.csv").open() as f:
-        rows = [r for r in csv.DictReader(f) if r.get("eval_success") not in (None, "")]
-    samples = sorted({int(float(r["env_steps"])) for r in rows})
-    first_seed = min(int(float(r["seed"])) for r in rows)
-    success = np.full((seeds, len(samples)), np.nan)
-    for r in rows:
-        success[int(float(r["seed"])) - first_seed, samples.index(int(float(r["env_steps"])))] = float(r["eval_success"])
-    return samples, success
-
-
-def _slug(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-." else "_" for c in name).strip("_")
-
-
 def run_methods(task: str, variants: dict[str, ae.ExplorationConfig], budget: Budget, quick: bool,
                 runs: pathlib.Path, keep_losses: bool = False, resume: bool = False, devices: int = 0,
                 on_result=None) -> dict[str, Any]:
@@ -119,16 +101,16 @@ def run_methods(task: str, variants: dict[str, ae.ExplorationConfig], budget: Bu
     for name, cfg in variants.items():
         cfg = dataclasses.replace(cfg, record_losses=keep_losses)
         config = run_config(task, cfg, budget, devices)
-        run_dir = runs / task / _slug(name)
+        run_dir = runs / task / common.slug(name)
         again = resume and checkpoint.latest_step(run_dir / "checkpoints") is not None
         print(f"{task} {name}: {'resuming' if again else 'training'} in {run_dir}", flush=True)
         t0 = time.perf_counter()
         res = loops.train(config, out_dir=run_dir, resume=again, overwrite=not again)
         seconds = time.perf_counter() - t0
-        samples, success = curves(run_dir, budget.seeds)
+        samples, success = common.curves(run_dir, budget.seeds)
         results[name] = {"method": cfg.method, "samples": samples, "success_per_seed": success.tolist(),
-                         "mean": success.mean(0).tolist(), "ci95": ci95(success).tolist(),
-                         "final_mean": float(success[:, -1].mean()), "final_ci95": float(ci95(success)[-1]),
+                         "mean": success.mean(0).tolist(), "ci95": common.ci95(success).tolist(),
+                         "final_mean": float(success[:, -1].mean()), "final_ci95": float(common.ci95(success)[-1]),
                          "seconds": seconds, "run_dir": str(run_dir), "config": _config_dict(cfg)}
         if keep_losses:
             per_round = [r["batch_losses"] for r in res.metrics if "batch_losses" in r]
@@ -144,38 +126,8 @@ def _stack_losses(rows: list[np.ndarray], seeds: int) -> np.ndarray:
     return np.stack(per_seed)
 
 
-def ci95(curves: np.ndarray) -> np.ndarray:
-    """Half-width of the 95% normal confidence interval of the mean over seeds."""
-    return 1.96 * curves.std(0, ddof=1) / np.sqrt(curves.shape[0]) if curves.shape[0] > 1 else np.zeros(curves.shape[1])
-
-
 def _config_dict(cfg) -> dict[str, Any]:
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-
-
-def _meta(exp: str, task: str, budget: Budget, quick: bool) -> dict[str, Any]:
-    return {"experiment": exp, "task": task, "quick": quick, "seeds": budget.seeds, "device": str(jax.devices()[0]),
-            "jax": jax.__version__, "command": " ".join(["python -m experiments.adversarial_exploration"] + sys.argv[1:]),
-            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
-
-
-def plot_curves(path: pathlib.Path, title: str, runs: dict[str, Any]) -> None:
-    """Mean success vs samples with a 95% CI band per variant."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    for name, r in runs.items():
-        x, m, c = np.asarray(r["samples"]), np.asarray(r["mean"]), np.asarray(r["ci95"])
-        ax.plot(x, m, label=name)
-        ax.fill_between(x, m - c, m + c, alpha=0.2)
-    ax.set(xlabel="collected samples", ylabel="success rate", title=title, ylim=(0, 1))
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    files.write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=120), binary=True)
-    plt.close(fig)
 
 
 def plot_kde(path: pathlib.Path, title: str, losses: dict[str, np.ndarray], delta: float) -> dict[str, Any]:
@@ -204,17 +156,18 @@ def plot_kde(path: pathlib.Path, title: str, losses: dict[str, np.ndarray], delt
     return modes
 
 
+def _meta(exp: str, task: str, budget: Budget, quick: bool) -> dict[str, Any]:
+    return common.meta("experiments.adversarial_exploration", exp, task, budget.seeds, quick)
+
+
+def _write(exp: str, task: str, payload: dict[str, Any], out: pathlib.Path) -> pathlib.Path:
+    return common.write_json(out / exp, task, payload)
+
+
 def _table(task: str, runs: dict[str, Any]) -> None:
     print(f"\n{task}: final success (mean +- 95% CI over seeds)")
     for name, r in sorted(runs.items(), key=lambda kv: -kv[1]["final_mean"]):
         print(f"  {name:>14} {r['final_mean']:.3f} +- {r['final_ci95']:.3f}  at {r['samples'][-1]:,} samples ({r['seconds']:.0f} s)")
-
-
-def _write(exp: str, task: str, payload: dict[str, Any], out: pathlib.Path) -> pathlib.Path:
-    folder = out / exp
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{task}.json"
-    return files.write_text(path, json.dumps(payload, indent=1))
 
 
 def variants_for(exp: str, cfg: ae.ExplorationConfig, methods: list[str]) -> dict[str, ae.ExplorationConfig]:
@@ -255,7 +208,7 @@ def run_experiment(exp: str, task: str, budget: Budget, quick: bool, methods: li
         payload["kde_modes"] = plot_kde(folder / f"{task}.png", f"{task}: L_I, first 2K batches", first, cfg.delta)
         payload["loss_quantiles"] = {k: np.quantile(v, [0.1, 0.5, 0.9]).tolist() for k, v in first.items()}
     else:
-        plot_curves(folder / f"{task}.png", f"{task} ({exp})", runs)
+        common.plot_curves(folder / f"{task}.png", f"{task} ({exp})", runs)
     payload["runs"] = runs
     path = _write(exp, task, payload, out)
     _table(task, runs)

@@ -1,0 +1,76 @@
+"""What every paper experiment shares: per-seed curves from a run folder, confidence
+intervals, a plot of curves with CI bands, and the JSON payload's header and file."""
+
+from __future__ import annotations
+
+import csv
+import json
+import pathlib
+import sys
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from mjxrl import files
+
+
+def curves(run_dir: pathlib.Path, seeds: int, column: str = "eval_success") -> tuple[list[int], np.ndarray]:
+    """(env steps, ``column`` per seed ``(seeds, evals)``) from a run folder's ``metrics.csv``
+    (the rows where ``column`` was written: the evaluations)."""
+    with (run_dir / "metrics.csv").open() as f:
+        rows = [r for r in csv.DictReader(f) if r.get(column) not in (None, "")]
+    if not rows:
+        raise ValueError(f"{run_dir / 'metrics.csv'} has no {column!r} rows (did the run evaluate?)")
+    steps = sorted({int(float(r["env_steps"])) for r in rows})
+    first_seed = min(int(float(r["seed"])) for r in rows)
+    values = np.full((seeds, len(steps)), np.nan)
+    for r in rows:
+        values[int(float(r["seed"])) - first_seed, steps.index(int(float(r["env_steps"])))] = float(r[column])
+    return steps, values
+
+
+def ci95(curves: np.ndarray) -> np.ndarray:
+    """Half-width of the 95% normal confidence interval of the mean over seeds (axis 0)."""
+    return 1.96 * curves.std(0, ddof=1) / np.sqrt(curves.shape[0]) if curves.shape[0] > 1 else np.zeros(curves.shape[1])
+
+
+def slug(name: str) -> str:
+    """A variant's name as a folder name."""
+    return "".join(c if c.isalnum() or c in "-." else "_" for c in name).strip("_")
+
+
+def meta(module: str, exp: str, task: str, seeds: int, quick: bool) -> dict[str, Any]:
+    """The header of an experiment's JSON: what ran, where, with which command."""
+    return {"experiment": exp, "task": task, "quick": quick, "seeds": seeds, "device": str(jax.devices()[0]),
+            "jax": jax.__version__, "command": " ".join([f"python -m {module}"] + sys.argv[1:]),
+            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+
+
+def write_json(folder: pathlib.Path, name: str, payload: dict[str, Any]) -> pathlib.Path:
+    """``folder/name.json`` (atomically)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    return files.write_text(folder / f"{name}.json", json.dumps(payload, indent=1))
+
+
+def plot_curves(path: pathlib.Path, title: str, runs: dict[str, Any], xlabel: str = "collected samples",
+                ylabel: str = "success rate", ylim: tuple[float, float] | None = (0, 1)) -> None:
+    """Mean vs steps with a 95% CI band per variant (``runs[name]``: ``samples``, ``mean``, ``ci95``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for name, r in runs.items():
+        x, m, c = np.asarray(r["samples"]), np.asarray(r["mean"]), np.asarray(r["ci95"])
+        ax.plot(x, m, label=name)
+        ax.fill_between(x, m - c, m + c, alpha=0.2)
+    ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    files.write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=120), binary=True)
+    plt.close(fig)
