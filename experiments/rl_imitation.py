@@ -8,7 +8,8 @@ intervals, a PNG of the returns, and a printed table):
 * ``fig4``: the full model (lambda 0.5, demonstration curriculum) against RL (lambda 0),
   GAIL (lambda 1) and RL without the curriculum, on lift, stack and clear.
 * ``fig5a``: ablations on stack, one change each to the full model: RL only, GAIL only,
-  no curriculum, value on proprioception instead of the physical state (pixels only),
+  no curriculum, value on proprioception instead of the physical state and no auxiliary
+  head (pixels only),
   no discriminator mask (D on the full physical state), actions in D's input, no LSTM
   (state observations only: the pixel policy is recurrent), and no domain randomisation
   (when the budget randomises).
@@ -79,10 +80,11 @@ def quick_budget() -> Budget:
 
 def observation_overrides(obs: str) -> tuple[dict[str, Any], dict[str, Any]]:
     """(learner, env) overrides for an observation mode: ``pixels`` (the paper's visuomotor
-    policy, value on ``state``) or ``state`` (policy and value on ``state``)."""
+    policy with the auxiliary head on ``aux_target``, value on ``state``) or ``state``
+    (policy and value on ``state``)."""
     if obs == "pixels":
         return ({"ppo.policy_pixels_key": "pixels", "ppo.policy_obs_key": "proprio", "ppo.recurrent": True,
-                 "ppo.value_obs_key": "state"}, {"pixels": True})
+                 "ppo.value_obs_key": "state", "ppo.aux_obs_key": "aux_target"}, {"pixels": True})
     if obs == "state":
         return {"ppo.policy_obs_key": "state", "ppo.value_obs_key": "state"}, {"pixels": False}
     raise ValueError(f"unknown observation mode {obs!r}; valid: {', '.join(OBS)}")
@@ -107,6 +109,7 @@ def variants_for(exp: str, budget: Budget) -> dict[str, tuple[dict[str, Any], di
            "D with actions": ({**FULL, "discriminator.use_action": True}, {})}
     if budget.obs == "pixels":
         out["value on proprio"] = ({**FULL, "ppo.value_obs_key": "proprio"}, {})
+        out["no auxiliary head"] = ({**FULL, "ppo.aux_obs_key": ""}, {})
     else:
         out["LSTM policy"] = ({**FULL, "ppo.recurrent": True}, {})
     if budget.randomise:

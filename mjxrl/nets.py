@@ -95,7 +95,10 @@ class VisuomotorCore(nn.Module):
     """Pixels through :class:`PixelEncoder` and proprioception through an MLP, concatenated
     into an LSTM, then a linear head (Zhu et al. 2018); one time step, carry explicit.
 
-    ``x`` is ``(pixels, proprio)``; ``reset`` (bool) zeroes the carry before the step.
+    ``x`` is ``(pixels, proprio)``; ``reset`` (bool) zeroes the carry before the step. With
+    ``aux_size`` > 0 it also has the paper's auxiliary head (:meth:`aux`: an MLP of
+    ``aux_hidden`` on the encoder's features, predicting e.g. the objects' positions), so
+    that a regression loss on it trains the encoder too.
     """
 
     hidden: Sequence[int]
@@ -103,20 +106,37 @@ class VisuomotorCore(nn.Module):
     out: int
     act: str = "tanh"
     pixel_features: int = 128
+    aux_size: int = 0
+    aux_hidden: Sequence[int] = (200, 100)
 
-    @nn.compact
+    def setup(self):
+        self.encoder = PixelEncoder(self.pixel_features, self.act)
+        self.proprio_layers = [nn.Dense(w, kernel_init=nn.initializers.lecun_uniform()) for w in self.hidden]
+        self.lstm = nn.OptimizedLSTMCell(self.lstm_size)
+        self.head = nn.Dense(self.out, kernel_init=nn.initializers.variance_scaling(0.01, "fan_avg", "uniform"))
+        if self.aux_size:
+            self.aux_head = MLP(self.aux_hidden, self.aux_size, act=self.act)
+
     def __call__(self, carry, x, reset: jax.Array):
         pixels, proprio = x
         f = activation(self.act)
-        seen = PixelEncoder(self.pixel_features, self.act)(pixels)
-        for width in self.hidden:
-            proprio = f(nn.Dense(width, kernel_init=nn.initializers.lecun_uniform())(proprio))
+        seen = self.encoder(pixels)
+        for layer in self.proprio_layers:
+            proprio = f(layer(proprio))
         h = jnp.concatenate([seen, proprio], axis=-1)
         keep = (~reset)[..., None].astype(h.dtype)
         carry = jax.tree.map(lambda c: c * keep, carry)
-        carry, y = nn.OptimizedLSTMCell(self.lstm_size)(carry, h)
-        init = nn.initializers.variance_scaling(0.01, "fan_avg", "uniform")
-        return carry, nn.Dense(self.out, kernel_init=init)(y)
+        carry, y = self.lstm(carry, h)
+        return carry, self.head(y)
+
+    def aux(self, pixels: jax.Array) -> jax.Array:
+        """The auxiliary head's prediction from ``pixels`` (``[..., H, W, C]`` -> ``[..., aux_size]``)."""
+        return self.aux_head(self.encoder(pixels))
+
+    def init_all(self, carry, x, reset: jax.Array):
+        """Touch every submodule (``init(..., method=VisuomotorCore.init_all)`` creates the aux head too)."""
+        out = self(carry, x, reset)
+        return (out, self.aux(x[0])) if self.aux_size else out
 
 
 # --- squashed Gaussian ------------------------------------------------------------

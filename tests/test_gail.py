@@ -3,6 +3,8 @@ reward's endpoints, the demonstration curriculum and exact resume, on native Fet
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -221,4 +223,51 @@ def test_visuomotor_policy_shapes_carry_resets_and_update():
     new, metrics = jax.jit(learner.update)(state, batch, jax.random.PRNGKey(2))
     assert np.isfinite(float(metrics["policy_loss"]))
     moved = jax.tree.map(lambda a, b: float(jnp.abs(a - b).max()), new.params["policy"], state.params["policy"])
-    assert moved["params"]["PixelEncoder_0"]["Conv_0"]["kernel"] > 0  # the CNN is trained through the LSTM
+    assert moved["params"]["encoder"]["Conv_0"]["kernel"] > 0  # the CNN is trained through the LSTM
+
+
+def _square_frames(rng, n):
+    """Black 64x64 frames with a white 12-pixel square at a random place; target: its centre in [0, 1]."""
+    frames = np.zeros((n, 64, 64, 3), np.uint8)
+    corner = rng.integers(0, 52, (n, 2))
+    for i, (r, c) in enumerate(corner):
+        frames[i, r:r + 12, c:c + 12] = 255
+    return frames, ((corner + 6) / 64.0).astype(np.float32)
+
+
+def test_auxiliary_head_learns_to_locate_an_object_from_pixels():
+    """``ppo.aux_obs_key``: the head on the CNN's features regresses ``aux_target`` from each
+    update's frames; on fresh frames every update, its error falls (it learned the mapping,
+    not the frames)."""
+    from mjxrl.algos import ppo
+
+    config = ppo.PPOConfig(policy_pixels_key="pixels", policy_obs_key="proprio", value_obs_key="state",
+                           recurrent=True, lstm_size=16, policy_hidden=(16,), value_hidden=(16,), unroll_length=4,
+                           batch_size=8, num_minibatches=1, num_updates_per_batch=1, activation="tanh",
+                           aux_obs_key="aux_target", aux_updates=40, aux_batch_size=32, aux_learning_rate=1e-3)
+    spec = {"pixels": (64, 64, 3), "proprio": (3,), "state": (4,), "aux_target": (2,)}
+    learner = ppo.make(config, spec, 2)
+    state = learner.init(jax.random.PRNGKey(0))
+    assert state.params["policy"]["params"]["aux_head"]["Dense_2"]["kernel"].shape[-1] == 2
+    rng = np.random.default_rng(0)
+    update = jax.jit(learner.update)
+    losses = []
+    for i in range(6):
+        frames, target = _square_frames(rng, 32)
+        obs = {"pixels": jnp.asarray(frames.reshape(8, 4, 64, 64, 3)), "proprio": jnp.zeros((8, 4, 3)),
+               "state": jnp.zeros((8, 4, 4)), "aux_target": jnp.asarray(target.reshape(8, 4, 2))}
+        batch = rollout.Transition(obs=obs, action=jnp.zeros((8, 4, 2)),
+                                   extras=ppo.ActOutput(jnp.zeros((8, 4, 2)), jnp.zeros((8, 4))),
+                                   reward=jnp.zeros((8, 4)), terminated=jnp.zeros((8, 4), bool),
+                                   truncated=jnp.zeros((8, 4), bool), final_obs=obs,
+                                   reset=jnp.zeros((8, 4), bool).at[:, 0].set(True),
+                                   carry0=learner.initial_carry((8,)))
+        state, metrics = update(state, batch, jax.random.PRNGKey(i))
+        losses.append(float(metrics["aux_loss"]))
+    # predicting the mean position has error ~ 2 * var(U[6/64, 58/64]) ~ 0.11
+    assert losses[-1] < 0.3 * losses[0] and losses[-1] < 0.03, losses
+    with pytest.raises(ValueError, match="needs ppo.policy_pixels_key"):
+        ppo.PPOConfig(aux_obs_key="aux_target").validate()
+    with pytest.raises(ValueError, match="'aux_target' not produced"):
+        ppo.make(dataclasses.replace(config, aux_obs_key="aux_target"), {k: v for k, v in spec.items()
+                                                                         if k != "aux_target"}, 2)

@@ -61,6 +61,14 @@ class PPOConfig:
     # a CNN on these pixels and an MLP on policy_obs_key, e.g. "proprio", into the LSTM);
     # needs recurrent=True; the value still reads value_obs_key (e.g. the physical "state")
     policy_pixels_key: str = ""
+    # Zhu et al.'s auxiliary head: an observation key (e.g. "aux_target", the blocks' positions)
+    # that an MLP (200, 100) on the pixel encoder's features learns to predict (squared error),
+    # which trains the encoder too; needs policy_pixels_key. Per update, aux_updates Adam steps
+    # (the paper's 5) at aux_learning_rate, each on aux_batch_size random frames of the batch
+    aux_obs_key: str = ""
+    aux_updates: int = 5
+    aux_batch_size: int = 256
+    aux_learning_rate: float = 1e-4
     value_obs_key: str = "state"
     # matmul precision of the learner's networks (acting and updating): "highest" is float32;
     # "high" lets GPUs use TF32 tensor cores (about 3x faster matmuls, 10-bit mantissa inputs),
@@ -98,6 +106,12 @@ class PPOConfig:
         if self.policy_pixels_key and not self.recurrent:
             raise ValueError("ppo.policy_pixels_key needs ppo.recurrent=true (pixels and proprioception meet in "
                              "the LSTM, as Zhu et al.'s policy)")
+        if self.aux_obs_key and not self.policy_pixels_key:
+            raise ValueError("ppo.aux_obs_key (the auxiliary head) needs ppo.policy_pixels_key: it predicts the "
+                             "target from the pixel encoder's features")
+        if self.aux_obs_key and (self.aux_updates < 1 or self.aux_batch_size < 1 or self.aux_learning_rate <= 0):
+            raise ValueError("ppo.aux_updates >= 1, ppo.aux_batch_size >= 1 and ppo.aux_learning_rate > 0 "
+                             "with ppo.aux_obs_key")
         if self.init_std and self.init_std <= nets.MIN_STD:
             raise ValueError(f"ppo.init_std must be 0 (the head's default) or > {nets.MIN_STD}, got {self.init_std}")
         if self.advantages not in ("batch", "minibatch"):

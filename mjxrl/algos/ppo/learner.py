@@ -15,7 +15,7 @@ recurrent policy can be replayed through its sequences; minibatches are sets of
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +39,7 @@ class PPOState:
     normalizer: running_statistics.RunningStatisticsState
     kl_coef: jax.Array
     updates: jax.Array
+    aux_opt_state: Any = None  # the auxiliary head's Adam state (``ppo.aux_obs_key``), over the policy's parameters
 
 
 @struct.dataclass
@@ -123,14 +124,15 @@ def make(
     config.validate()
     shapes = _shapes(obs_spec)
     if isinstance(shapes, dict):
-        for k in {config.policy_obs_key, config.value_obs_key} | ({config.policy_pixels_key} - {""}):
+        for k in {config.policy_obs_key, config.value_obs_key} | ({config.policy_pixels_key, config.aux_obs_key} - {""}):
             if k not in shapes:
                 raise ValueError(f"observation key {k!r} not produced by the env; available: {', '.join(shapes)} "
-                                 f"(set ppo.policy_obs_key / ppo.value_obs_key / ppo.policy_pixels_key)")
+                                 f"(set ppo.policy_obs_key / ppo.value_obs_key / ppo.policy_pixels_key / ppo.aux_obs_key)")
         norm_spec: Any = {k: jax.ShapeDtypeStruct(s, jnp.float32) for k, s in shapes.items() if len(s) == 1}
     else:
         norm_spec = jax.ShapeDtypeStruct(shapes, jnp.float32)
     opt = optimizer(config, total_updates, rate_scale(config, shapes, action_size))
+    aux = _aux(config, action_size, networks.aux_size(config, shapes)) if config.aux_obs_key else None
 
     def init(key: jax.Array) -> PPOState:
         k_pi, k_v = jax.random.split(key)
@@ -141,6 +143,7 @@ def make(
             normalizer=running_statistics.init_state(norm_spec),
             kl_coef=jnp.asarray(config.kl_coef_init, jnp.float32),
             updates=jnp.zeros((), jnp.int32),
+            aux_opt_state=aux.init(params["policy"]) if aux else None,
         )
 
     def act(state: PPOState, obs: Any, carry: Any, key: jax.Array, deterministic: bool = False):
@@ -153,10 +156,46 @@ def make(
 
     def update(state: PPOState, batch: rollout.Transition, key: jax.Array):
         with jax.default_matmul_precision(config.matmul_precision):
-            return _update(config, opt, action_size, constrain_minibatches, state, batch, key)
+            if aux is None:
+                return _update(config, opt, action_size, constrain_minibatches, state, batch, key)
+            key, k_aux = jax.random.split(key)
+            state, metrics = _update(config, opt, action_size, constrain_minibatches, state, batch, key)
+            policy, aux_opt_state, aux_metrics = aux.update(state.params["policy"], state.aux_opt_state, batch, k_aux)
+            state = state.replace(params={**state.params, "policy": policy}, aux_opt_state=aux_opt_state)
+            return state, {**metrics, **aux_metrics}
 
     return learner_lib.Learner(init=init, update=update, act=act,
                                initial_carry=lambda shape: networks.initial_carry(config, shape))
+
+
+class _AuxUpdate(NamedTuple):
+    init: Callable
+    update: Callable
+
+
+def _aux(config: PPOConfig, action_size: int, size: int) -> _AuxUpdate:
+    """The auxiliary head's own optimiser: ``update(policy_params, opt_state, batch, key)`` takes
+    ``aux_updates`` Adam steps of the squared error to ``obs[aux_obs_key]`` on random frames."""
+    opt = optax.adam(config.aux_learning_rate)
+
+    def loss(params, mb):
+        pixels, target = mb
+        err = jnp.mean(jnp.sum((networks.aux_predict(params, config, action_size, size, pixels) - target) ** 2, -1))
+        return err, {"aux_loss": err}
+
+    def update(params, opt_state, batch: rollout.Transition, key):
+        pixels = batch.obs[config.policy_pixels_key]
+        frames = pixels.reshape((-1,) + pixels.shape[-3:])
+        targets = batch.obs[config.aux_obs_key].reshape(-1, size).astype(jnp.float32)
+
+        def sample(k):
+            idx = jax.random.randint(k, (config.aux_batch_size,), 0, frames.shape[0])
+            return frames[idx], targets[idx]
+
+        params, opt_state, metrics = optim.sampled(opt, loss, params, opt_state, sample, key, config.aux_updates)
+        return params, opt_state, {"aux_loss": metrics["aux_loss"].mean()}
+
+    return _AuxUpdate(init=opt.init, update=update)
 
 
 def _prepare(config: PPOConfig, action_size: int, state: PPOState, batch: rollout.Transition) -> losses.UpdateData:

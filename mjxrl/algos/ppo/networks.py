@@ -18,10 +18,12 @@ def select(obs: Any, key: str) -> Any:
     return obs[key] if isinstance(obs, dict) else obs
 
 
-def policy_module(config: PPOConfig, action_size: int):
-    """The policy network: mean and pre-softplus scale of each action dimension."""
+def policy_module(config: PPOConfig, action_size: int, aux_size: int = 0):
+    """The policy network: mean and pre-softplus scale of each action dimension (a
+    visuomotor one with ``aux_size`` > 0 also has the auxiliary head)."""
     if config.policy_pixels_key:
-        return nets.VisuomotorCore(config.policy_hidden, config.lstm_size, 2 * action_size, config.activation)
+        return nets.VisuomotorCore(config.policy_hidden, config.lstm_size, 2 * action_size, config.activation,
+                                   aux_size=aux_size)
     if config.recurrent:
         return nets.LSTMPolicyCore(config.policy_hidden, config.lstm_size, 2 * action_size, config.activation)
     return nets.MLP(config.policy_hidden, 2 * action_size, config.activation, last_scale=0.01,
@@ -61,6 +63,16 @@ def policy_step(params, normalizer, config: PPOConfig, action_size: int, carry, 
     return carry, nets.gaussian_params(out, config.init_std)
 
 
+def aux_size(config: PPOConfig, obs_shapes: Any) -> int:
+    """Size of the auxiliary head's target (0 without one)."""
+    return int(obs_shapes[config.aux_obs_key][-1]) if config.aux_obs_key else 0
+
+
+def aux_predict(params, config: PPOConfig, action_size: int, size: int, pixels: jax.Array) -> jax.Array:
+    """The auxiliary head's prediction of the ``size``-long target from raw ``pixels``."""
+    return policy_module(config, action_size, size).apply(params, pixels, method=nets.VisuomotorCore.aux)
+
+
 def value(params, normalizer, config: PPOConfig, obs) -> jax.Array:
     """State values of a batch of observations."""
     x = normalise(normalizer, config, select(obs, config.value_obs_key), config.value_obs_key)
@@ -89,8 +101,11 @@ def init_params(k_pi: jax.Array, k_v: jax.Array, config: PPOConfig, obs_shapes: 
     pi_obs = jnp.zeros(select(obs_shapes, config.policy_obs_key))
     if config.policy_pixels_key:
         pi_obs = (jnp.zeros(obs_shapes[config.policy_pixels_key], jnp.uint8), pi_obs)
-    module = policy_module(config, action_size)
-    if config.recurrent:
+    module = policy_module(config, action_size, aux_size(config, obs_shapes))
+    if config.policy_pixels_key:
+        pi_params = module.init(k_pi, initial_carry(config, ()), pi_obs, jnp.zeros((), bool),
+                                method=nets.VisuomotorCore.init_all)
+    elif config.recurrent:
         pi_params = module.init(k_pi, initial_carry(config, ()), pi_obs, jnp.zeros((), bool))
     else:
         pi_params = module.init(k_pi, pi_obs)
