@@ -65,10 +65,13 @@ class Budget:
     eval_every: int = 1_000_000
     obs: str = "pixels"
     randomise: bool = True  # the paper's domain randomisation (JacoConfig.randomise)
-    # GAILConfig overrides for every variant: the paper's learning rates (policy 1e-4, value
-    # 1e-3) and K = 50 (the LSTM's truncated backpropagation and the return's horizon: one unroll)
+    # GAILConfig overrides for every variant: the paper's PPO, with an adaptive KL penalty
+    # (objective "kl"), learning rates 1e-4 (policy) and 1e-3 (value), and K = 50: the LSTM's
+    # truncated backpropagation is one 50-step unroll, and gae_lambda 1 makes each advantage a
+    # K-step return bootstrapped from the value at the unroll's end
     learner: dict[str, Any] = dataclasses.field(default_factory=lambda: {
-        "ppo.learning_rate": 1e-4, "ppo.value_learning_rate": 1e-3, "ppo.unroll_length": 50})
+        "ppo.objective": "kl", "ppo.learning_rate": 1e-4, "ppo.value_learning_rate": 1e-3,
+        "ppo.unroll_length": 50, "ppo.gae_lambda": 1.0})
 
 
 def quick_budget() -> Budget:

@@ -34,7 +34,7 @@ def test_pixel_budget_trains_the_visuomotor_policy_and_the_value_on_state():
     assert (ppo.policy_pixels_key, ppo.policy_obs_key, ppo.recurrent, ppo.value_obs_key) == (
         "pixels", "proprio", True, "state")
     assert (ppo.learning_rate, ppo.value_learning_rate, ppo.unroll_length) == (1e-4, 1e-3, 50)
-    assert ppo.aux_obs_key == "aux_target"
+    assert ppo.aux_obs_key == "aux_target" and (ppo.objective, ppo.gae_lambda) == ("kl", 1.0)
     assert rl_imitation.run_config("JacoLift", *rl_imitation.variants_for("fig5a", rl_imitation.Budget())[
         "no auxiliary head"], rl_imitation.Budget()).learner.ppo.aux_obs_key == ""
 
