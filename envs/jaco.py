@@ -357,11 +357,9 @@ class JacoConfig(core.EnvConfig):
     frictionloss_scale: tuple[float, float] = (0.5, 1.5)
     gain_scale: tuple[float, float] = (0.8, 1.2)
     block_rgb: float = 0.1
-    appearance_rgb: float = 0.2
-    appearance_light: float = 0.3
-    appearance_ambient: float = 0.3
-    cam_pos: float = 0.01
-    cam_rot: float = 0.02
+    # the rendered scene's per-episode ranges (with randomise; --set env.appearance.rgb=0.1)
+    appearance: render.RandomiseConfig = render.RandomiseConfig(rgb=0.2, light=0.3, ambient=0.3, cam_pos=0.01,
+                                                                cam_rot=0.02)
 
     def validate(self) -> None:
         super().validate()
@@ -372,7 +370,7 @@ class JacoConfig(core.EnvConfig):
         for name in ("block_size", "block_mass", "reach_distance", "lift_height", "stack_xy", "stack_gap"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("workspace", "block_gap", "arm_noise", "block_rgb", "cam_pos", "cam_rot"):
+        for name in ("workspace", "block_gap", "arm_noise", "block_rgb"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("block_size_range", "block_mass_range", "block_friction_range", "damping_scale", "armature_scale",
@@ -380,11 +378,6 @@ class JacoConfig(core.EnvConfig):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"{name} must be (low, high) with 0 < low <= high, got {(lo, hi)}")
-
-    def appearance(self) -> render.RandomiseConfig:
-        """The appearance ranges of :mod:`mjxrl.render`."""
-        return render.RandomiseConfig(rgb=self.appearance_rgb, light=self.appearance_light,
-                                      ambient=self.appearance_ambient, cam_pos=self.cam_pos, cam_rot=self.cam_rot)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -573,7 +566,7 @@ class JacoEnv(core.Env):
 
     def _draw_appearance(self, key: jax.Array):
         k_scene, k_block = jax.random.split(key)
-        app = render.randomise(self.scene, k_scene, self.config.appearance())
+        app = render.randomise(self.scene, k_scene, self.config.appearance)
         base = jnp.asarray(self.scene.rgb)[self._block_render]
         c = self.config.block_rgb
         jitter = jax.random.uniform(k_block, base.shape, minval=-c, maxval=c)
