@@ -20,6 +20,7 @@ in either case.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import pathlib
 import sys
@@ -328,6 +329,13 @@ def split(demos: Demos, test_fraction: float, seed: int) -> tuple[Demos, Demos]:
 CACHE = experts.CACHE / "demos"
 
 
+def _observation_digest(env: core.Env) -> str:
+    """A short digest of the env's observation keys and shapes: the same task with other
+    observations (pixels on or off) caches its demonstrations in another file."""
+    spec = sorted((k, tuple(v)) for k, v in env.observation_shapes().items())
+    return hashlib.sha1(repr(spec).encode()).hexdigest()[:8]
+
+
 def cached_split(env: core.Env, env_id: str, train: int, held_out: int, *, seed: int = 0,
                  cache: pathlib.Path | None = None, verbose: bool = True) -> tuple[Demos, Demos]:
     """``train`` and ``held_out`` successful, non-trivial expert episodes (the paper's
@@ -339,7 +347,7 @@ def cached_split(env: core.Env, env_id: str, train: int, held_out: int, *, seed:
     cache file is reported and collected again."""
     n = train + held_out
     version = experts.version(env)
-    path = (cache or CACHE) / f"{env_id}_{n}_seed{seed}_{version}.npz"
+    path = (cache or CACHE) / f"{env_id}_{n}_seed{seed}_{version}_{_observation_digest(env)}.npz"
     data = None
     if path.exists():
         try:

@@ -248,7 +248,7 @@ def test_demo_cache_is_keyed_by_expert_version_and_rewritten_when_damaged(tmp_pa
     assert calls == [10] and len(train) == 6 and len(held_out) == 4
     (path,) = tmp_path.glob("*.npz")
     version = experts.version(env)
-    assert path.name == f"FetchReach_10_seed0_{version}.npz" and demos.read_header(path)["expert_version"] == version
+    assert path.name.startswith(f"FetchReach_10_seed0_{version}_") and demos.read_header(path)["expert_version"] == version
     demos.cached_split(env, "FetchReach", 6, 4, cache=tmp_path, verbose=False)
     assert calls == [10], "the cache is reused"
     path.write_bytes(path.read_bytes()[:100])  # e.g. a killed writer of an older mjxrl
@@ -256,6 +256,11 @@ def test_demo_cache_is_keyed_by_expert_version_and_rewritten_when_damaged(tmp_pa
     assert calls == [10, 10] and "collecting the demonstrations again" in capsys.readouterr().err
     np.testing.assert_array_equal(again.actions, train.actions)
     assert not [p for p in tmp_path.iterdir() if p != path], "written atomically: no temporary files left"
+    # other observations (e.g. pixels on) are another cache file, not a rewrite of this one
+    shapes = env.observation_shapes()
+    monkeypatch.setattr(env, "observation_shapes", lambda: {**shapes, "pixels": (8, 8, 3)})
+    demos.cached_split(env, "FetchReach", 6, 4, cache=tmp_path, verbose=False)
+    assert calls == [10, 10, 10] and len(list(tmp_path.glob("*.npz"))) == 2 and path.exists()
 
 
 def test_cli_demos_collect(tmp_path, capsys):
