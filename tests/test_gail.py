@@ -271,3 +271,16 @@ def test_auxiliary_head_learns_to_locate_an_object_from_pixels():
     with pytest.raises(ValueError, match="'aux_target' not produced"):
         ppo.make(dataclasses.replace(config, aux_obs_key="aux_target"), {k: v for k, v in spec.items()
                                                                          if k != "aux_target"}, 2)
+
+
+def test_demonstrations_of_a_pixel_env_come_from_its_state_twin():
+    """GAIL's demos never need frames (D reads ``object``, the curriculum physical states), so a
+    pixel env's are collected without rendering, with every other setting the same."""
+    from mjxrl import core
+    from mjxrl.algos.gail.program import demo_env
+
+    env = core.make("JacoLift", pixels=True, block_mass=0.12)
+    twin = demo_env(env, "JacoLift")
+    assert twin.config == dataclasses.replace(env.config, pixels=False)
+    assert "pixels" not in twin.observation_shapes() and "object" in twin.observation_shapes()
+    assert demo_env(twin, "JacoLift") is twin

@@ -10,6 +10,7 @@ own resets and reports its return and final-step metrics (``eval_success``, ...)
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Callable
 
 import jax
@@ -43,8 +44,22 @@ def demo_features(config: disc_lib.DiscriminatorConfig, demos: demos_lib.Demos) 
     return np.asarray(x).reshape(-1, x.shape[-1])
 
 
+def demo_env(env: core.Env, env_id: str) -> core.Env:
+    """The env whose demonstrations GAIL uses: ``env``, or, when its config renders pixels
+    (``pixels=True``), the same task without rendering. The discriminator reads object
+    features and the curriculum physical states, never frames, and rendering every step
+    is most of a pixel env's cost (and its frames most of a demo file)."""
+    cfg = getattr(env, "config", None)
+    if not getattr(cfg, "pixels", False):
+        return env
+    fields = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
+    return core.make(env_id, **{**fields, "pixels": False})
+
+
 def load_demos(config: GAILConfig, env: core.Env, env_id: str) -> demos_lib.Demos:
-    """``config.demos_file`` (checked against the env), else the scripted expert's demos (cached)."""
+    """``config.demos_file`` (checked against :func:`demo_env`), else the scripted expert's
+    demos in it (collected once and cached)."""
+    env = demo_env(env, env_id)
     if config.demos_file:
         return demos_lib.load(config.demos_file, env=env, env_id=env_id)
     return demos_lib.cached_split(env, env_id, config.num_demos, 0, seed=config.demo_seed)[0]
