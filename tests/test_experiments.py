@@ -2,11 +2,17 @@
 folder's evaluations become per-seed curves with CIs (training is covered by the learners' tests)."""
 
 import csv
+import pathlib
+import sys
 
 import numpy as np
 import pytest
 
-from experiments import common, rl_imitation
+# experiments/ is not installed (it is run from a checkout, `python -m experiments...`): reach it
+# from the checkout, after the installed packages so that mjxrl stays the installed one
+sys.path.append(str(pathlib.Path(__file__).parent.parent))
+
+from experiments import common, rl_imitation  # noqa: E402
 
 
 @pytest.mark.parametrize("budget", [rl_imitation.quick_budget(), rl_imitation.Budget()], ids=["quick", "paper"])
