@@ -118,12 +118,19 @@ class VisuomotorCore(nn.Module):
             self.aux_head = MLP(self.aux_hidden, self.aux_size, act=self.act)
 
     def __call__(self, carry, x, reset: jax.Array):
+        return self.core(carry, self.encode(x), reset)
+
+    def encode(self, x) -> jax.Array:
+        """The LSTM's input from ``(pixels, proprio)``, for any leading axes: a sequence's frames
+        go through the CNN as one batch, outside the time loop (see :meth:`core`)."""
         pixels, proprio = x
         f = activation(self.act)
-        seen = self.encoder(pixels)
         for layer in self.proprio_layers:
             proprio = f(layer(proprio))
-        h = jnp.concatenate([seen, proprio], axis=-1)
+        return jnp.concatenate([self.encoder(pixels), proprio], axis=-1)
+
+    def core(self, carry, h: jax.Array, reset: jax.Array):
+        """One LSTM step on encoded inputs ``h``: ``(carry, head output)``."""
         keep = (~reset)[..., None].astype(h.dtype)
         carry = jax.tree.map(lambda c: c * keep, carry)
         carry, y = self.lstm(carry, h)

@@ -284,3 +284,28 @@ def test_demonstrations_of_a_pixel_env_come_from_its_state_twin():
     assert twin.config == dataclasses.replace(env.config, pixels=False)
     assert "pixels" not in twin.observation_shapes() and "object" in twin.observation_shapes()
     assert demo_env(twin, "JacoLift") is twin
+
+
+def test_visuomotor_replay_encodes_all_frames_at_once_and_matches_stepping():
+    """The update replays a visuomotor policy with every frame through the CNN in one batch and
+    only the LSTM in the time loop; that is the same function as stepping it (with resets)."""
+    from mjxrl.algos import ppo
+    from mjxrl.algos.ppo import networks
+
+    config = ppo.PPOConfig(policy_pixels_key="pixels", policy_obs_key="proprio", value_obs_key="state",
+                           recurrent=True, lstm_size=8, policy_hidden=(8,), value_hidden=(8,), activation="tanh")
+    spec = {"pixels": (64, 64, 3), "proprio": (3,), "state": (4,)}
+    state = ppo.make(config, spec, 2).init(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(1)
+    obs = {"pixels": jnp.asarray(rng.integers(0, 256, (2, 5, 64, 64, 3)), jnp.uint8),
+           "proprio": jnp.asarray(rng.normal(size=(2, 5, 3)), jnp.float32), "state": jnp.zeros((2, 5, 4))}
+    reset = jnp.zeros((2, 5), bool).at[:, 0].set(True).at[0, 3].set(True)
+    carry0 = networks.initial_carry(config, (2,))
+    mean, std = networks.replay_policy(state.params["policy"], state.normalizer, config, 2, obs, reset, carry0)
+    carry, means = carry0, []
+    for t in range(5):
+        carry, (m, _) = networks.policy_step(state.params["policy"], state.normalizer, config, 2, carry,
+                                             jax.tree.map(lambda x: x[:, t], obs), reset[:, t])
+        means.append(m)
+    np.testing.assert_allclose(mean, jnp.stack(means, 1), rtol=1e-5, atol=1e-6)
+    assert mean.shape == std.shape == (2, 5, 2)

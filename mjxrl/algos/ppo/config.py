@@ -65,6 +65,7 @@ class PPOConfig:
     # that an MLP (200, 100) on the pixel encoder's features learns to predict (squared error),
     # which trains the encoder too; needs policy_pixels_key. Per update, aux_updates Adam steps
     # (the paper's 5) at aux_learning_rate, each on aux_batch_size random frames of the batch
+    # (at most as many as it has)
     aux_obs_key: str = ""
     aux_updates: int = 5
     aux_batch_size: int = 256

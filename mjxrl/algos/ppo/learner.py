@@ -188,8 +188,10 @@ def _aux(config: PPOConfig, action_size: int, size: int) -> _AuxUpdate:
         frames = pixels.reshape((-1,) + pixels.shape[-3:])
         targets = batch.obs[config.aux_obs_key].reshape(-1, size).astype(jnp.float32)
 
+        size_mb = min(config.aux_batch_size, frames.shape[0])  # no more frames per step than the batch has
+
         def sample(k):
-            idx = jax.random.randint(k, (config.aux_batch_size,), 0, frames.shape[0])
+            idx = jax.random.randint(k, (size_mb,), 0, frames.shape[0])
             return frames[idx], targets[idx]
 
         params, opt_state, metrics = optim.sampled(opt, loss, params, opt_state, sample, key, config.aux_updates)

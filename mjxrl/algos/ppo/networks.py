@@ -50,17 +50,37 @@ def normalise(normalizer, config: PPOConfig, x: jax.Array, key: str) -> jax.Arra
     return running_statistics.normalize(x, stats)
 
 
+def _policy_input(normalizer, config: PPOConfig, obs):
+    """What the policy network reads: the (normalised) policy observation, with the raw
+    uint8 pixels beside it for a visuomotor policy (its encoder scales them)."""
+    x = normalise(normalizer, config, select(obs, config.policy_obs_key), config.policy_obs_key)
+    return (obs[config.policy_pixels_key], x) if config.policy_pixels_key else x
+
+
 def policy_step(params, normalizer, config: PPOConfig, action_size: int, carry, obs, reset):
     """One policy step: ``(carry, (mean, std))`` of the pre-squash Gaussian."""
-    x = normalise(normalizer, config, select(obs, config.policy_obs_key), config.policy_obs_key)
-    if config.policy_pixels_key:  # raw uint8 pixels: the encoder scales them
-        x = (obs[config.policy_pixels_key], x)
+    x = _policy_input(normalizer, config, obs)
     module = policy_module(config, action_size)
     if config.recurrent:
         carry, out = module.apply(params, carry, x, reset)
     else:
         out = module.apply(params, x)
     return carry, nets.gaussian_params(out, config.init_std)
+
+
+def _replay_visuomotor(params, normalizer, config: PPOConfig, action_size: int, obs, reset, carry0):
+    """:func:`replay_policy` of a visuomotor policy: every frame of the ``[S, T]`` batch through
+    the CNN at once (one large convolution, not T small ones in the loop), then the LSTM over time."""
+    module = policy_module(config, action_size)
+    h = module.apply(params, _policy_input(normalizer, config, obs), method=nets.VisuomotorCore.encode)
+
+    def body(carry, xs):
+        h_t, r_t = xs
+        return module.apply(params, carry, h_t, r_t, method=nets.VisuomotorCore.core)
+
+    _, out = jax.lax.scan(body, carry0, (jnp.swapaxes(h, 0, 1), jnp.swapaxes(reset, 0, 1)))
+    mean, std = nets.gaussian_params(jnp.swapaxes(out, 0, 1), config.init_std)
+    return mean, std
 
 
 def aux_size(config: PPOConfig, obs_shapes: Any) -> int:
@@ -85,6 +105,8 @@ def replay_policy(params, normalizer, config: PPOConfig, action_size: int, obs, 
     if not config.recurrent:
         _, out = policy_step(params, normalizer, config, action_size, None, obs, reset)
         return out
+    if config.policy_pixels_key:
+        return _replay_visuomotor(params, normalizer, config, action_size, obs, reset, carry0)
 
     def body(carry, xs):
         o, r = xs
