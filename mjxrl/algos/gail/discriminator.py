@@ -4,7 +4,7 @@
 demonstrations. It is trained to maximise ``E_demo[log D] + E_agent[log(1 - D)]`` (the
 paper's eq. 1; binary cross-entropy with demos labelled 1), and rewards the policy with
 ``r_gail = -log(1 - D) = softplus(logit)``, clipped to ``[0, max_reward]`` (10 in the
-paper).
+paper); ``reward_form="logit"`` rewards with ``log D - log(1 - D)`` instead (AIRL's form).
 
 Features are the concatenation of the observation keys ``obs_keys`` (the object-centric
 ``object`` of the Jaco tasks: the paper hides the arm's state from the discriminator, which
@@ -13,7 +13,8 @@ otherwise becomes too strong) taken from each transition's *next* observation
 ``use_action`` the action is appended (the paper's D(s, a)). They are normalised by
 running statistics of the agent's and the demonstrations' features, updated before each
 training round. An optional gradient penalty (Gulrajani et al. 2017's, on random
-interpolates of demo and agent features, towards unit norm) regularises D.
+interpolates of demo and agent features, towards unit norm, taken on the network's
+normalised input) regularises D.
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ from mjxrl import learner as learner_lib
 from mjxrl import nets, optim
 
 
+REWARD_FORMS = ("gail", "logit")
+
+
 @dataclasses.dataclass(frozen=True)
 class DiscriminatorConfig:
     """The discriminator's network and training (paper defaults, Appendix B)."""
@@ -44,6 +48,13 @@ class DiscriminatorConfig:
     use_action: bool = False  # optional in the paper's ablation (Fig. 5a): little difference
     gradient_penalty: float = 0.0  # weight of the gradient penalty; 0: none (the paper uses none)
     max_reward: float = 10.0
+    # "gail": the paper's r = -log(1 - D), clipped to [0, max_reward]; "logit": r = log D - log(1 - D)
+    # (the logit itself, AIRL's form, Fu et al. 2018), clipped to [-max_reward, max_reward]: zero where D
+    # cannot tell (D = 0.5) and negative where the agent's states are. With a smooth (gradient-penalised) D
+    # whose logit falls about linearly away from the demonstrations it is a cone around them, concave as
+    # a distance reward is, where -log(1 - D) = softplus(logit) flattens to 0 away from them and is convex
+    # there: a convex reward pays for action noise, so PPO's std grows and the agent drifts further out
+    reward_form: str = "gail"
     normalize: bool = True
 
     def validate(self) -> None:
@@ -57,6 +68,9 @@ class DiscriminatorConfig:
             raise ValueError("gail.discriminator.obs_keys must name at least one observation key")
         if self.gradient_penalty < 0 or self.max_reward <= 0:
             raise ValueError("gail.discriminator: gradient_penalty >= 0 and max_reward > 0")
+        if self.reward_form not in REWARD_FORMS:
+            raise ValueError(f"gail.discriminator.reward_form must be one of {', '.join(REWARD_FORMS)}, got "
+                             f"{self.reward_form!r}")
 
 
 @struct.dataclass
@@ -85,8 +99,11 @@ def transition_features(config: DiscriminatorConfig, batch) -> jax.Array:
     return features(config, batch.final_obs, batch.action)
 
 
-def gail_reward(logit: jax.Array, max_reward: float) -> jax.Array:
-    """``-log(1 - D)`` with ``D = sigmoid(logit)``, clipped to ``[0, max_reward]``."""
+def gail_reward(logit: jax.Array, max_reward: float, form: str = "gail") -> jax.Array:
+    """``-log(1 - D)`` with ``D = sigmoid(logit)``, clipped to ``[0, max_reward]`` (``form="gail"``),
+    or ``log D - log(1 - D) = logit`` clipped to ``[-max_reward, max_reward]`` (``form="logit"``)."""
+    if form == "logit":
+        return jnp.clip(logit, -max_reward, max_reward)
     return jnp.clip(jax.nn.softplus(logit), 0.0, max_reward)
 
 
@@ -94,18 +111,26 @@ def _network(config: DiscriminatorConfig) -> nets.MLP:
     return nets.MLP(config.hidden, 1, act=config.activation)
 
 
+def normalized(state: DiscriminatorState, config: DiscriminatorConfig, x: jax.Array) -> jax.Array:
+    """Features as the network sees them (normalised by the running statistics when ``normalize``)."""
+    return running_statistics.normalize(x, state.normalizer) if config.normalize else x
+
+
+def _net_logits(config: DiscriminatorConfig, params: Any, x: jax.Array) -> jax.Array:
+    return _network(config).apply(params, x)[..., 0]
+
+
 def logits(state: DiscriminatorState, config: DiscriminatorConfig, x: jax.Array) -> jax.Array:
     """``logit D`` of features ``x`` (``[..., feature]`` -> ``[...]``)."""
-    if config.normalize:
-        x = running_statistics.normalize(x, state.normalizer)
-    return _network(config).apply(state.params, x)[..., 0]
+    return _net_logits(config, state.params, normalized(state, config, x))
 
 
 def reward(config: DiscriminatorConfig):
     """``reward(state, batch) -> r_gail`` per transition (the batch's reward shape)."""
 
     def fn(state: DiscriminatorState, batch) -> jax.Array:
-        return gail_reward(logits(state, config, transition_features(config, batch)), config.max_reward)
+        return gail_reward(logits(state, config, transition_features(config, batch)), config.max_reward,
+                           config.reward_form)
 
     return fn
 
@@ -150,8 +175,12 @@ def make(config: DiscriminatorConfig, demo_features: jax.Array) -> learner_lib.L
             total = bce_loss(l_demo, l_agent)
             metrics = {"disc_loss": total, "disc_accuracy": 0.5 * (jnp.mean(l_demo > 0) + jnp.mean(l_agent < 0))}
             if config.gradient_penalty > 0:
-                x_mix = mix[:, None] * x_demo + (1 - mix[:, None]) * x_agent
-                grads = jax.vmap(jax.grad(lambda x: logits(s, config, x)))(x_mix)
+                # on the network's own (normalised) input: the norm target 1 is then in units of the
+                # features' spread, whatever their physical units (in metres a raw-feature gradient
+                # of norm 1 is ~1/std times flatter and the penalty holds D near 0.5 everywhere)
+                n_demo, n_agent = normalized(s, config, x_demo), normalized(s, config, x_agent)
+                x_mix = mix[:, None] * n_demo + (1 - mix[:, None]) * n_agent
+                grads = jax.vmap(jax.grad(lambda x: _net_logits(config, params, x)))(x_mix)
                 penalty = jnp.mean((jnp.linalg.norm(grads, axis=-1) - 1.0) ** 2)
                 total = total + config.gradient_penalty * penalty
                 metrics["disc_gradient_penalty"] = penalty
