@@ -1,7 +1,7 @@
 """Zhu et al. (RSS 2018), "Reinforcement and Imitation Learning for Diverse Visuomotor
 Skills", on mjxrl's Jaco tasks (``--algo gail``, ``mjxrl.algos.gail``).
 
-Experiments (one command each; JSON per task under ``experiments/results/<exp>/`` with
+Experiments (one command each; JSON per task under ``experiments/results/rl_imitation/<exp>/`` with
 per-seed curves of evaluation return and success, final means and 95% confidence
 intervals, a PNG of the returns, and a printed table):
 
@@ -51,8 +51,14 @@ TASKS = ("JacoLift", "JacoStack", "JacoClear")
 EXPERIMENTS = ("fig4", "fig5a", "fig5b")
 LAMBDAS = (0.0, 0.3, 0.5, 0.7, 1.0)
 OBS = ("pixels", "state")
-RESULTS = pathlib.Path(__file__).parent / "results"
+RESULTS = pathlib.Path(__file__).parent / "results" / "rl_imitation"
 MODULE = "experiments.rl_imitation"
+
+
+# Not the paper's (it uses none): a gradient penalty of 10 on D's normalised input. Without it pure
+# GAIL did not learn FetchReach on the CPU (D becomes an indicator of the demos' states and its
+# reward is flat 0 wherever the agent is; benchmarks/results/cpu_gail_fetch_reach_attempts.json)
+GRADIENT_PENALTY = {"discriminator.gradient_penalty": 10.0}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,12 +77,13 @@ class Budget:
     # K-step return bootstrapped from the value at the unroll's end
     learner: dict[str, Any] = dataclasses.field(default_factory=lambda: {
         "ppo.objective": "kl", "ppo.learning_rate": 1e-4, "ppo.value_learning_rate": 1e-3,
-        "ppo.unroll_length": 50, "ppo.gae_lambda": 1.0})
+        "ppo.unroll_length": 50, "ppo.gae_lambda": 1.0, **GRADIENT_PENALTY})
 
 
 def quick_budget() -> Budget:
     """CPU-sized: 3 seeds x 32 envs, 60K steps per seed, state observations, no randomisation."""
-    learner = {"ppo.batch_size": 32, "ppo.num_minibatches": 4, "ppo.unroll_length": 25, "num_demos": 30}
+    learner = {"ppo.batch_size": 32, "ppo.num_minibatches": 4, "ppo.unroll_length": 25, "num_demos": 30,
+               **GRADIENT_PENALTY}
     return Budget(seeds=3, num_envs=32, total_steps=60_000, eval_every=20_000, obs="state", randomise=False,
                   learner=learner)
 
@@ -208,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--total-steps", type=int, default=0, help="env steps per seed (0: the budget's)")
     p.add_argument("--num-envs", type=int, default=0, help="envs per seed (0: the budget's)")
     p.add_argument("--quick", action="store_true", help="CPU-sized budget")
-    p.add_argument("--out", default=str(RESULTS), help="results folder (default experiments/results)")
+    p.add_argument("--out", default=str(RESULTS), help="results folder (default experiments/results/rl_imitation)")
     p.add_argument("--runs", default=None, help="folder of the variants' run folders (default <out>/<exp>/runs)")
     p.add_argument("--resume", action="store_true", help="continue killed variants from their checkpoints")
     p.add_argument("--devices", type=int, default=0, help="devices the envs are sharded over (0: every device)")
