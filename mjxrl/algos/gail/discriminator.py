@@ -50,10 +50,10 @@ class DiscriminatorConfig:
     max_reward: float = 10.0
     # "gail": the paper's r = -log(1 - D), clipped to [0, max_reward]; "logit": r = log D - log(1 - D)
     # (the logit itself, AIRL's form, Fu et al. 2018), clipped to [-max_reward, max_reward]: zero where D
-    # cannot tell (D = 0.5) and negative where the agent's states are. With a smooth (gradient-penalised) D
-    # whose logit falls about linearly away from the demonstrations it is a cone around them, concave as
-    # a distance reward is, where -log(1 - D) = softplus(logit) flattens to 0 away from them and is convex
-    # there: a convex reward pays for action noise, so PPO's std grows and the agent drifts further out
+    # cannot tell (D = 0.5), negative where the agent's states are. With a smooth (gradient-penalised) D,
+    # whose logit falls about linearly away from the demonstrations, it is a cone around them, as a
+    # -distance reward is; -log(1 - D) = softplus(logit) flattens to 0 away from them, so an agent out
+    # there sees little slope (pure GAIL on FetchReach learnt faster and steadier with "logit")
     reward_form: str = "gail"
     normalize: bool = True
 
