@@ -55,10 +55,12 @@ RESULTS = pathlib.Path(__file__).parent / "results" / "rl_imitation"
 MODULE = "experiments.rl_imitation"
 
 
-# Not the paper's (it uses none): a gradient penalty of 10 on D's normalised input. Without it pure
-# GAIL did not learn FetchReach on the CPU (D becomes an indicator of the demos' states and its
-# reward is flat 0 wherever the agent is; benchmarks/results/cpu_gail_fetch_reach_attempts.json)
-GRADIENT_PENALTY = {"discriminator.gradient_penalty": 10.0}
+# Not the paper's discriminator training (no penalty, 5 steps at 1e-4, r = -log(1 - D)): pure GAIL
+# learnt FetchReach on the CPU only with a gradient penalty of 10 on D's normalised input and a
+# near-optimal D each iteration (50 steps at 1e-3); the logit reward was the steadier form
+# (benchmarks/results/cpu_gail_fetch_reach_attempts.json). Both budgets use these.
+STRONG_DISCRIMINATOR = {"discriminator.gradient_penalty": 10.0, "discriminator.learning_rate": 1e-3,
+                        "discriminator.updates_per_batch": 50, "discriminator.reward_form": "logit"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,13 +79,13 @@ class Budget:
     # K-step return bootstrapped from the value at the unroll's end
     learner: dict[str, Any] = dataclasses.field(default_factory=lambda: {
         "ppo.objective": "kl", "ppo.learning_rate": 1e-4, "ppo.value_learning_rate": 1e-3,
-        "ppo.unroll_length": 50, "ppo.gae_lambda": 1.0, **GRADIENT_PENALTY})
+        "ppo.unroll_length": 50, "ppo.gae_lambda": 1.0, **STRONG_DISCRIMINATOR})
 
 
 def quick_budget() -> Budget:
     """CPU-sized: 3 seeds x 32 envs, 60K steps per seed, state observations, no randomisation."""
     learner = {"ppo.batch_size": 32, "ppo.num_minibatches": 4, "ppo.unroll_length": 25, "num_demos": 30,
-               **GRADIENT_PENALTY}
+               **STRONG_DISCRIMINATOR}
     return Budget(seeds=3, num_envs=32, total_steps=60_000, eval_every=20_000, obs="state", randomise=False,
                   learner=learner)
 
