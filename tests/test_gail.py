@@ -309,3 +309,27 @@ def test_visuomotor_replay_encodes_all_frames_at_once_and_matches_stepping():
         means.append(m)
     np.testing.assert_allclose(mean, jnp.stack(means, 1), rtol=1e-5, atol=1e-6)
     assert mean.shape == std.shape == (2, 5, 2)
+
+
+# Pure GAIL (no task reward) on FetchReach as it learnt (benchmarks/results/cpu_gail_fetch_reach_attempts.json:
+# seeds 0-3 reach eval success 1.0 by 300K steps, training success >= 0.8 from 115-140K); the paper's
+# discriminator training (5 steps at 1e-4, no penalty) did not learn it at any budget tried.
+GAIL_ONLY = {"lam": 1.0, "curriculum_eps": 0.5, "num_demos": 100,
+             "ppo": {"batch_size": 32, "num_minibatches": 4, "unroll_length": 25, "discounting": 0.95},
+             "discriminator": {"gradient_penalty": 10.0, "learning_rate": 1e-3, "updates_per_batch": 50,
+                               "reward_form": "logit"}}
+
+
+def test_gail_only_learns_fetch_reach_from_the_scripted_experts_demonstrations(tmp_path, monkeypatch):
+    """Imitation alone: the policy never sees the task reward, and reaches >= 80 % of the
+    expert's success (the expert succeeds in every episode, benchmarks.expert_success) from
+    the env's own resets within about two CPU minutes (seed 0)."""
+    monkeypatch.setenv("MJXRL_CACHE", str(tmp_path / "cache"))
+    cfg = loops.make_config({"env_id": "FetchReach", "algo": "gail", "num_envs": 32, "total_steps": 200_000,
+                             "seed": 0, "eval_envs": 64, "eval_every_chunks": 0, "eval_at_end": True},
+                            GAIL_ONLY, {})
+    result = loops.train(cfg, out_dir=tmp_path / "run", verbose=False)
+    final = result.metrics[-1]
+    first = next(r for r in result.metrics if not np.isnan(r["episode_return"]))
+    assert final["eval_success"] >= 0.8, final["eval_success"]
+    assert final["episode_return"] > first["episode_return"] + 20  # the sparse task return, from about -42
