@@ -30,6 +30,7 @@ from typing import Any
 import jax
 
 from benchmarks.jaco_throughput import source_commit
+from mjxrl.algos.gail import GAILConfig
 from benchmarks.train_throughput import _write, device_name, ours_ppo_rate, raw_step_runner, versions
 
 ENV_ID = "JacoLift"
@@ -40,8 +41,9 @@ def learner_overrides(variant: str, num_envs: int, unroll: int) -> tuple[str, di
     per update, in 4 minibatches."""
     minibatches = 4 if num_envs % 4 == 0 else 1
     batch = {"unroll_length": unroll, "batch_size": num_envs // minibatches, "num_minibatches": minibatches}
-    if variant == "ppo_state":
-        return "ppo", {**batch, "policy_obs_key": "state", "value_obs_key": "state"}, {"pixels": False}
+    if variant == "ppo_state":  # GAIL's PPO defaults (its initial action std; a noisier arm costs more physics)
+        return "ppo", {**batch, "policy_obs_key": "state", "value_obs_key": "state",
+                       "init_std": GAILConfig().ppo.init_std}, {"pixels": False}
     gail = {f"ppo.{k}": v for k, v in batch.items()} | {"num_demos": 20}
     if variant == "gail_state":
         return "gail", gail, {"pixels": False}
