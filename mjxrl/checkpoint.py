@@ -139,7 +139,9 @@ def save(directory: str | pathlib.Path, step: int, state: Any, meta: dict[str, A
     directory = pathlib.Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     flat = _flat(state)
-    meta = dict(meta, num_leaves=len(flat), sha256=checksum(flat))
+    # the stored dtypes: a `like` state given at restore may hold a leaf as a Python scalar (e.g. a
+    # state fresh from init, before jit made it an array), which must not recast what was saved
+    meta = dict(meta, num_leaves=len(flat), sha256=checksum(flat), dtypes={k: v.dtype.str for k, v in flat.items()})
     _check_space(directory, step, flat)
     try:
         with _quiet_orbax(), _manager(directory) as mgr:
@@ -178,6 +180,8 @@ def all_steps(directory: str | pathlib.Path) -> list[int]:
 
 def _restore_step(directory: pathlib.Path, step: int, like: Any) -> tuple[Any, dict[str, Any]]:
     abstract = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in _flat(like).items()}
+    stored = _stored_dtypes(directory, step)
+    abstract = {k: jax.ShapeDtypeStruct(a.shape, np.dtype(stored.get(k, a.dtype))) for k, a in abstract.items()}
     try:
         with _quiet_orbax(), _manager(directory) as mgr:
             out = mgr.restore(
@@ -199,6 +203,16 @@ def _restore_step(directory: pathlib.Path, step: int, like: Any) -> tuple[Any, d
             f"delete {directory / str(step)} to resume from an earlier checkpoint, or start a new run"
         )
     return _unflat(flat, like), meta
+
+
+def _stored_dtypes(directory: pathlib.Path, step: int) -> dict[str, str]:
+    """The leaf dtypes checkpoint ``step`` recorded (none for older checkpoints or unreadable meta)."""
+    try:
+        with _quiet_orbax(), _manager(directory) as mgr:
+            meta = mgr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        return dict(meta.get("dtypes", {}))
+    except Exception:  # a damaged meta is reported by the full restore that follows
+        return {}
 
 
 def restore(

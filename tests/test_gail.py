@@ -235,10 +235,10 @@ def _square_frames(rng, n):
     return frames, ((corner + 6) / 64.0).astype(np.float32)
 
 
-def test_auxiliary_head_learns_to_locate_an_object_from_pixels():
+def test_auxiliary_head_learns_to_locate_an_object_from_pixels(tmp_path):
     """``ppo.aux_obs_key``: the head on the CNN's features regresses ``aux_target`` from each
     update's frames; on fresh frames every update, its error falls (it learned the mapping,
-    not the frames)."""
+    not the frames); its parameters and optimiser resume exactly from a checkpoint."""
     from mjxrl.algos import ppo
 
     config = ppo.PPOConfig(policy_pixels_key="pixels", policy_obs_key="proprio", value_obs_key="state",
@@ -266,6 +266,12 @@ def test_auxiliary_head_learns_to_locate_an_object_from_pixels():
         losses.append(float(metrics["aux_loss"]))
     # predicting the mean position has error ~ 2 * var(U[6/64, 58/64]) ~ 0.11
     assert losses[-1] < 0.3 * losses[0] and losses[-1] < 0.03, losses
+    # the head and its optimiser are part of the learner's state: a checkpoint resumes them exactly
+    checkpoint.save(tmp_path / "ckpt", 6, state, {})
+    restored, _ = checkpoint.restore(tmp_path / "ckpt", learner.init(jax.random.PRNGKey(9)))
+    after = [update(s, batch, jax.random.PRNGKey(7))[0] for s in (state, restored)]
+    for x, y in zip(jax.tree.leaves(after[0]), jax.tree.leaves(after[1]), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     with pytest.raises(ValueError, match="needs ppo.policy_pixels_key"):
         ppo.PPOConfig(aux_obs_key="aux_target").validate()
     with pytest.raises(ValueError, match="'aux_target' not produced"):
