@@ -17,7 +17,7 @@ Usage::
     python -m benchmarks.gail_throughput --out benchmarks/results/cpu_gail_throughput.json        # native, CPU
     bash benchmarks/run_gpu_gail.sh      # GPU machine: --mode gpu (MJX-JAX, 1024 envs)
 
-Target (issue): the pixel learner >= 10K env steps/s including rendering on one H100.
+Target: the pixel learner >= 10K env steps/s including rendering on one H100.
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ from typing import Any
 import jax
 
 from benchmarks.jaco_throughput import source_commit
-from mjxrl.algos.gail import GAILConfig
 from benchmarks.train_throughput import _write, device_name, ours_ppo_rate, raw_step_runner, versions
+from mjxrl.algos.gail import GAILConfig
 
 ENV_ID = "JacoLift"
 
