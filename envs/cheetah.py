@@ -27,6 +27,14 @@ Task (as ``dm_control.suite.cheetah.run``):
     zero-control steps, time reset to 0.
 
 ``eulerdamp=False`` compiles Playground's variant of the model (implicit joint damping off).
+
+``CheetahRunPixels``: the same task seen through :class:`mjxrl.wrappers.Pixels` (64x64 RGB
+from the ``side`` camera, which tracks the cheetah's centre of mass; 3 stacked frames,
+oldest first) outside :class:`mjxrl.wrappers.ActionRepeat` (2): one frame per agent step,
+rewards summed over the repeated physics steps. ``protocol`` sets the episode:
+``"paper"`` (Luck et al.: 420 agent steps = 840 physics steps) or ``"benchmark"`` (the
+common pixel-RL setting: 1000 physics steps = 500 agent steps, returns on dm_control's
+0-1000 scale). ``state`` stays in the observation dict for critics and sanity runs.
 """
 
 from __future__ import annotations
@@ -61,6 +69,39 @@ class CheetahConfig(core.EnvConfig):
         super().validate()
         if self.settle_steps < 0:
             raise ValueError(f"settle_steps must be >= 0, got {self.settle_steps}")
+
+
+# agent steps per episode of each pixel protocol (action repeat 2)
+PIXEL_PROTOCOLS = {"paper": 420, "benchmark": 500}
+
+
+@dataclasses.dataclass(frozen=True)
+class CheetahPixelsConfig(CheetahConfig):
+    """CheetahRunPixels settings. ``episode_length`` is in physics steps as CheetahRun's;
+    0 takes the protocol's (``action_repeat`` x the protocol's agent steps)."""
+
+    episode_length: int = 0
+    protocol: str = "paper"
+    image_size: int = 64
+    frame_stack: int = 3
+    action_repeat: int = 2
+    camera: str = "side"
+
+    def validate(self) -> None:
+        if self.protocol not in PIXEL_PROTOCOLS:
+            raise ValueError(f"unknown protocol {self.protocol!r}; valid: {', '.join(PIXEL_PROTOCOLS)}")
+        if self.episode_length < 0:
+            raise ValueError(f"episode_length must be >= 0 (0: the protocol's), got {self.episode_length}")
+        for name in ("image_size", "frame_stack", "action_repeat"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        # the shared checks, on the episode length the env will run
+        super(CheetahPixelsConfig, dataclasses.replace(self, episode_length=self.physics_steps)).validate()
+
+    @property
+    def physics_steps(self) -> int:
+        """Physics (control) steps of an episode."""
+        return self.episode_length or self.action_repeat * PIXEL_PROTOCOLS[self.protocol]
 
 
 class CheetahRun(core.Env):
@@ -130,4 +171,14 @@ class CheetahRun(core.Env):
         )
 
 
+def cheetah_run_pixels(config: CheetahPixelsConfig) -> core.Env:
+    """``CheetahRunPixels``: CheetahRun with action repeat under a stacked-frame camera."""
+    from mjxrl import wrappers
+
+    base = CheetahRun(dataclasses.replace(config, episode_length=config.physics_steps))
+    repeated = wrappers.ActionRepeat(base, config.action_repeat)
+    return wrappers.Pixels(repeated, config.camera, config.image_size, config.image_size, frame_stack=config.frame_stack)
+
+
 core.register("CheetahRun", CheetahRun, CheetahConfig)
+core.register("CheetahRunPixels", cheetah_run_pixels, CheetahPixelsConfig)

@@ -36,21 +36,23 @@ class _Qpos:
 
 
 def _states(env_id: str, n: int = 3, every: int = 8, seed: int = 0):
+    """``n`` states of random-action episodes, and the env's newest frames there (if it renders)."""
     env = core.make(env_id, impl="native")
     step = jax.jit(env.step)
     key = jax.random.PRNGKey(seed)
     s = env.reset(key)
-    out = []
+    out, frames = [], []
     for i in range(n * every):
         key, k = jax.random.split(key)
         s = step(s, jax.random.uniform(k, (env.action_size,), minval=-1, maxval=1))
         if i % every == every - 1:
             out.append(s.data)
+            frames.append(np.asarray(s.obs["pixels"][..., -3:]) if "pixels" in s.obs else None)
     stack = lambda name: np.stack([np.asarray(getattr(d, name)) for d in out])  # noqa: E731
     m = env.physics.mj_model
     if m.nmocap:
-        return stack("qpos"), stack("mocap_pos"), stack("mocap_quat")
-    return stack("qpos"), np.zeros((n, 0, 3), np.float32), np.zeros((n, 0, 4), np.float32)
+        return stack("qpos"), stack("mocap_pos"), stack("mocap_quat"), frames
+    return stack("qpos"), np.zeros((n, 0, 3), np.float32), np.zeros((n, 0, 4), np.float32), frames
 
 
 def _ours(scene, qpos, mpos, mquat):
@@ -60,20 +62,20 @@ def _ours(scene, qpos, mpos, mquat):
 
 @functools.lru_cache(maxsize=None)
 def _compare(name: str):
-    if name == "cheetah":
-        model, camera, env_id = core.make("CheetahRun", impl="native").physics.mj_model, "side", "CheetahRun"
+    if name == "cheetah":  # states and frames of the pixel env, whose camera and size these are
+        model, camera, env_id = core.make("CheetahRun", impl="native").physics.mj_model, "side", "CheetahRunPixels"
     else:
         model, camera, env_id = tabletop_model(), "external_camera_0", "FetchPickAndPlace"
-    qpos, mpos, mquat = _states(env_id)
+    qpos, mpos, mquat, frames = _states(env_id)
     scene = render.make_scene(model, camera, H, W)
     ours = _ours(scene, qpos, mpos, mquat)
     ref = reference_frames(model, camera, H, W, qpos, mpos if mpos.size else None, mquat if mquat.size else None)
-    return model, scene, ours, ref
+    return model, scene, ours, ref, frames
 
 
 @pytest.mark.parametrize("name", ["cheetah", "tabletop"])
 def test_segmentation_and_depth_match_mujoco_renderer(name):
-    model, scene, ours, ref = _compare(name)
+    model, scene, ours, ref, _ = _compare(name)
     seg, rseg = ours.segmentation, ref["segmentation"]
     assert seg.shape == rseg.shape == (3, H, W)
     agreement = (seg == rseg).mean()
@@ -94,8 +96,53 @@ def test_segmentation_and_depth_match_mujoco_renderer(name):
     assert (ours.depth[seg < 0] == scene.far).all()
 
 
+def test_cheetah_run_pixels_frames_are_the_reference_scene():
+    """The pixel cheetah observes MuJoCo's view of its side camera: the frames it puts in
+    ``obs["pixels"]`` are the ray caster's for its physics state, whose geom ids agree with
+    MuJoCo's renderer on >= 99.9 % of pixels."""
+    _, _, ours, ref, frames = _compare("cheetah")
+    assert (ours.segmentation == ref["segmentation"]).mean() >= 0.999
+    frames = np.stack(frames)
+    assert frames.shape == ours.rgb.shape == (3, H, W, 3)
+    # the env's own native data and the kinematics path differ only in float rounding
+    assert (frames == ours.rgb).mean() >= 0.999
+    assert np.abs(frames.astype(int) - ours.rgb).max() <= 2
+
+
+def test_cheetah_run_pixels_repeats_actions_stacks_frames_and_ends_on_time():
+    pix = core.make("CheetahRunPixels", impl="native")
+    base = core.make("CheetahRun", impl="native", episode_length=840)
+    assert pix.episode_length == 420 and pix.dt == pytest.approx(2 * base.dt)
+    assert core.make("CheetahRunPixels", protocol="benchmark").episode_length == 500
+    assert core.make("CheetahRunPixels", protocol="benchmark", episode_length=100).episode_length == 50
+    with pytest.raises(ValueError, match="unknown protocol 'dmc'; valid: paper, benchmark"):
+        core.make("CheetahRunPixels", protocol="dmc")
+    a, b = jnp.linspace(-1, 1, 6), -jnp.linspace(-1, 1, 6)
+    key = jax.random.PRNGKey(3)
+
+    @jax.jit
+    def run():
+        s0 = pix.reset(key)
+        s1 = pix.step(s0, a)
+        s2 = pix.step(s1, b)
+        r0 = base.reset(key)
+        r1 = base.step(r0, a)
+        r2 = base.step(r1, a)
+        late = pix.step(s2.replace(t=jnp.int32(838)), a)
+        return s0, s1, s2, r1, r2, late
+
+    s0, s1, s2, r1, r2, late = jax.tree.map(np.asarray, run())
+    assert s0.obs["pixels"].shape == (H, W, 9) and s0.obs["pixels"].dtype == np.uint8
+    assert (s0.obs["pixels"][..., :3] == s0.obs["pixels"][..., 6:]).all()  # a reset repeats its first frame
+    np.testing.assert_array_equal(s1.obs["state"], r2.obs["state"])  # one agent step = two physics steps
+    assert s1.reward == pytest.approx(r1.reward + r2.reward, rel=1e-6)
+    assert (s2.obs["pixels"][..., :6] == s1.obs["pixels"][..., 3:]).all()  # oldest frame first, shifted
+    assert (s2.obs["pixels"][..., 6:] != s1.obs["pixels"][..., 6:]).any()
+    assert not s2.truncated and late.truncated and not late.terminated
+
+
 def test_tabletop_scene_covers_every_geom_type():
-    model, _, ours, ref = _compare("tabletop")
+    model, _, ours, ref, _ = _compare("tabletop")
     seen = {int(model.geom_type[g]) for g in np.unique(ours.segmentation) if g >= 0}
     G = mujoco.mjtGeom
     want = {G.mjGEOM_PLANE, G.mjGEOM_BOX, G.mjGEOM_SPHERE, G.mjGEOM_ELLIPSOID, G.mjGEOM_CYLINDER,
@@ -104,7 +151,7 @@ def test_tabletop_scene_covers_every_geom_type():
 
 
 def test_rgb_shading_and_colours():
-    _, scene, ours, ref = _compare("cheetah")
+    _, scene, ours, ref, _ = _compare("cheetah")
     rgb = ours.rgb.astype(np.float32)
     assert ours.rgb.dtype == np.uint8 and ours.rgb.shape == (3, H, W, 3)
     bg = ours.segmentation < 0
