@@ -1,3 +1,3 @@
 """mjxrl environments; importing this package registers them."""
 
-from mjxrl.envs import cheetah, fetch, jaco, point_mass, shadow_hand  # noqa: F401
+from mjxrl.envs import cheetah, fetch, jaco, peg_insertion, point_mass, shadow_hand  # noqa: F401
