@@ -24,7 +24,7 @@ String (``string``):
   * ``"chain"``: ``chain_links`` capsules joined by ball joints hanging from the anchor,
     the peg on a ball joint at the end (bends and twists; each link 5 g, armature and
     damping small enough to swing freely and large enough to stay stable at 2 ms).
-  The peg's free motion has a little damping (air drag): a swing decays over seconds.
+  The peg's free motion is damped (air drag, the knot's friction): a swing decays within about a second.
 
 Scene: the tube's opening (``TUBE_HALF`` = 20 mm half width, ``TUBE_HEIGHT`` = 80 mm tall)
 centred at ``tube_pos`` on the table; the peg (radius 12 mm, 104 mm long) hangs
@@ -68,8 +68,8 @@ PEG_REACH = PEG_HALF + PEG_RADIUS  # peg centre to its top / tip sites
 # torque limits bound a full 0.05 rad step to about 0.2 s
 SERVO_KP = (3600.0,) * 3 + (1800.0,) * 3
 SERVO_KV = (200.0,) * 3 + (100.0,) * 3
-PEG_DAMPING = 0.002  # the peg's free motion: slow air drag
-CHAIN_LINK_MASS, CHAIN_ARMATURE, CHAIN_DAMPING = 0.005, 1e-5, 2e-4
+PEG_DAMPING = 0.05  # the peg's free motion (air drag, the knot's friction): a swing decays in ~1 s
+CHAIN_LINK_MASS, CHAIN_ARMATURE, CHAIN_DAMPING = 0.005, 1e-5, 3e-3
 ARM_BODIES = tuple(f"b_{i}" for i in range(1, 7))
 EE_CAM_OFFSET = (0.0, -0.06, 0.02)  # world frame at the start pose, from the pinch site
 STRINGS = ("tendon", "chain")
@@ -198,6 +198,8 @@ def build_scene(config: PegInsertionConfig) -> mujoco.MjModel:
     """The compiled PegInsertion model (module docstring), camera ``ee_cam`` included."""
     spec = jaco.build_arm_scene((), solver_iterations=config.solver_iterations, ls_iterations=config.ls_iterations)
     _add_servos(spec)
+    for name in jaco.COLLIDERS.values():  # the workspace box keeps the hand above the rim
+        spec.geom(name).contype = spec.geom(name).conaffinity = 0
     _add_objects(spec, config)
     m = spec.compile()
     q = start_pose(m, config)
@@ -313,7 +315,8 @@ class PegInsertion(core.Env):
             obs["pixels"] = render.render_data(self.scene, data, start.appearance).rgb
         return obs
 
-    def _outcome(self, data) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def outcome(self, data) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(reward, terminated, success) of a physical state (module docstring)."""
         depth = self.insertion(data)
         success = depth >= self.config.success_depth
         left = ~self.in_workspace(data)
@@ -368,7 +371,7 @@ class PegInsertion(core.Env):
         arm = state.data.qpos[self._arm_q]
         target = jnp.clip(arm + self.config.max_delta * jnp.clip(action, -1.0, 1.0), self._q_lo, self._q_hi)
         data = physics.step(self.physics, state.data, target)
-        reward, done, success = self._outcome(data)
+        reward, done, success = self.outcome(data)
         return state.replace(data=data, obs=self._obs(data, state.task.start), reward=reward, terminated=done,
                              metrics=self._metrics(data, success))
 

@@ -194,12 +194,18 @@ def _demos_parser(sub) -> None:
     c = dsub.add_parser(
         "collect",
         help="run the scripted expert and save its successful episodes",
-        description="Run ENV_ID's scripted expert vectorised until --episodes successful episodes are kept; "
-        "each stores its start state, observations, actions, rewards and success.",
+        description="Run ENV_ID's scripted expert vectorised until --episodes successful episodes are kept "
+        "(every episode with --keep-failures); each stores its start state, observations, actions, rewards and "
+        "success. Envs whose paper records a noisy expert's mix (PegInsertion) default to it.",
     )
     c.add_argument("env_id", help="env with a scripted expert (FetchReach, FetchPush, FetchPickAndPlace, FetchSlide, HandReach, "
-                   "JacoLift, JacoStack, JacoClear)")
-    c.add_argument("--episodes", type=int, default=1000, help="episodes to keep")
+                   "JacoLift, JacoStack, JacoClear, PegInsertion)")
+    c.add_argument("--episodes", type=int, default=None,
+                   help="episodes to keep (default: the env's paper preset, e.g. PegInsertion 50; else 1000)")
+    c.add_argument("--expert-noise", type=float, default=None,
+                   help="Gaussian action noise std added to the expert (default: the preset's, e.g. PegInsertion 0.4; else 0)")
+    c.add_argument("--keep-failures", action=argparse.BooleanOptionalAction, default=None,
+                   help="keep unsuccessful episodes too (default: the preset's, e.g. on for PegInsertion; else off)")
     c.add_argument("--filter-trivial", action="store_true", help="drop episodes whose goal starts near the achieved goal (paper's filter; Fetch only)")
     c.add_argument("--out", default=None, help="output .npz (default: demos/ENV_ID.npz)")
     c.add_argument("--seed", type=int, default=0)
@@ -218,12 +224,18 @@ def _cmd_demos(args) -> int:
     renders = "pixels" in {f.name for f in dataclasses.fields(mjxrl.env_config(args.env_id))}
     env = mjxrl.make(args.env_id, impl=args.impl, threads=args.threads, **({"pixels": args.pixels} if renders else {}))
     out = pathlib.Path(args.out or f"demos/{args.env_id}.npz")
+    pre = demos.preset(args.env_id)
+    episodes = pre.episodes if args.episodes is None else args.episodes
+    noise = pre.expert_noise if args.expert_noise is None else args.expert_noise
+    keep_failures = pre.keep_failures if args.keep_failures is None else args.keep_failures
     t = time.perf_counter()
-    print(f"collecting {args.episodes:,} {args.env_id} demos (filter trivial: {args.filter_trivial}, impl {env.physics.impl})")
-    data, counts = demos.collect(env, args.env_id, args.episodes, filter_trivial=args.filter_trivial, seed=args.seed, batch=args.batch)
+    print(f"collecting {episodes:,} {args.env_id} demos (filter trivial: {args.filter_trivial}, expert noise {noise}, "
+          f"keep failures: {keep_failures}, impl {env.physics.impl})")
+    data, counts = demos.collect(env, args.env_id, episodes, filter_trivial=args.filter_trivial, seed=args.seed,
+                                 batch=args.batch, expert_noise=noise, keep_failures=keep_failures)
     demos.save(data, out)
-    print(f"kept {counts['kept']:,}/{counts['total']:,} episodes (expert success {counts['success_rate']:.3f}, "
-          f"trivial dropped {counts['trivial']:,}) in {time.perf_counter() - t:.0f} s -> {out}")
+    print(f"kept {counts['kept']:,}/{counts['total']:,} episodes ({int(data.success.sum()):,} successful; expert success "
+          f"{counts['success_rate']:.3f}, trivial dropped {counts['trivial']:,}) in {time.perf_counter() - t:.0f} s -> {out}")
     return 0
 
 

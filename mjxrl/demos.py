@@ -39,6 +39,26 @@ FORMAT_VERSION = 1
 TRIVIAL_DISTANCE = {"FetchReach": 0.2, "FetchPush": 0.2, "FetchPickAndPlace": 0.2, "FetchSlide": 0.1}
 
 
+@dataclasses.dataclass(frozen=True)
+class CollectPreset:
+    """How a paper recorded an env's demonstrations: the defaults of ``mjxrl demos collect``."""
+
+    episodes: int = 1000
+    expert_noise: float = 0.0
+    keep_failures: bool = False
+
+
+# Luck et al. trained the autoencoder and the dynamics on 50 insertion demonstrations of which
+# 19 succeeded: the expert with this action noise succeeds in ~38 % of episodes
+# (tests/test_peg_insertion.py measures it); every episode is kept.
+PRESETS = {"PegInsertion": CollectPreset(episodes=50, expert_noise=0.4, keep_failures=True)}
+
+
+def preset(env_id: str) -> CollectPreset:
+    """The collection defaults of ``env_id`` (the generic ones for envs without a preset)."""
+    return PRESETS.get(env_id, CollectPreset())
+
+
 @dataclasses.dataclass
 class Demos:
     """A set of episodes of one env, as host arrays (episode axis first)."""
@@ -156,16 +176,23 @@ def collect(
     batch: int = 1000,
     max_rounds: int = 100,
     verbose: bool = True,
+    expert_noise: float = 0.0,
+    keep_failures: bool = False,
 ) -> tuple[Demos, dict[str, Any]]:
     """Run the scripted expert until ``episodes`` episodes are kept.
 
-    Returns the demos and counts: ``total`` episodes run, ``kept``, ``success_rate`` of
-    the expert over all of them, ``trivial`` episodes dropped. Every per-step metric of
-    the env is recorded (``Demos.metrics``).
+    Successful episodes are kept (and, with ``filter_trivial``, only non-trivial ones);
+    ``keep_failures`` keeps every episode, for a paper's mix of good and bad
+    demonstrations; ``expert_noise`` adds Gaussian action noise of that std
+    (:func:`mjxrl.experts.with_noise`). Returns the demos and counts: ``total`` episodes
+    run, ``kept``, ``success_rate`` of the expert over all of them, ``trivial`` episodes
+    dropped. Every per-step metric of the env is recorded (``Demos.metrics``).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    policy = experts.get(env_id, env)
+    if expert_noise < 0:
+        raise ValueError(f"expert_noise must be >= 0, got {expert_noise}")
+    policy = experts.with_noise(experts.get(env_id, env), expert_noise)
     batch = min(batch, max(4 * episodes, 64))  # filters can keep few of a round
     run = jax.jit(lambda k: rollout.expert_episodes(env, policy, k, batch))
     parts, total, n_success, n_trivial, kept = [], 0, 0, 0, 0
@@ -180,7 +207,7 @@ def collect(
         success = np.asarray(succ[:, -1]) > 0.5
         first = {k: v[:, 0] for k, v in obs.items()}
         is_trivial = trivial(env_id, first) if filter_trivial else np.zeros_like(success)
-        keep = success & ~is_trivial
+        keep = ~is_trivial if keep_failures else success & ~is_trivial
         total += len(success)
         n_success += int(success.sum())
         n_trivial += int(is_trivial.sum())

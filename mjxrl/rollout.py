@@ -182,8 +182,14 @@ def expert_episodes(env: core.Env, policy: Callable[[core.Obs, jax.Array], jax.A
     step, ...): ``obs`` and ``physics`` (the physical state ``qpos``, ``qvel``, from which
     ``env.reset_to`` can start an episode mid-demonstration) have ``episode_length + 1``
     entries (the reset first), ``metrics`` is each step's metrics dict (``success``, and
-    e.g. ``stage`` on the Jaco tasks).
+    e.g. ``stage`` on the Jaco tasks). After a step that terminates the episode, the
+    remaining steps hold its final state (zero reward, the same metrics).
     """
+
+    def step(s, a):  # a terminated episode is over: it holds its final state, rewarding nothing
+        nxt = env.step(s, a)
+        held = s.replace(reward=jnp.zeros_like(s.reward), t=nxt.t)
+        return jax.tree.map(lambda x, y: jnp.where(s.terminated, x, y), held, nxt)
 
     def one(k):
         k_reset, k_pol = jax.random.split(k)
@@ -191,7 +197,7 @@ def expert_episodes(env: core.Env, policy: Callable[[core.Obs, jax.Array], jax.A
         physical = lambda s: {"qpos": s.data.qpos, "qvel": s.data.qvel}  # noqa: E731
         act = lambda s, c, kk: (policy(s.obs, kk), None, c)  # noqa: E731
         record = lambda s, a, e, nxt: (nxt.obs, a, nxt.reward, physical(nxt), nxt.metrics)  # noqa: E731
-        _, (obs, acts, rews, phys, metrics) = scan_steps(env.step, act, record, start, None,
+        _, (obs, acts, rews, phys, metrics) = scan_steps(step, act, record, start, None,
                                                          jax.random.split(k_pol, env.episode_length))
         prepend = lambda first, rest: jnp.concatenate([first[None], rest])  # noqa: E731
         obs = jax.tree.map(prepend, start.obs, obs)
