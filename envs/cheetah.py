@@ -86,6 +86,7 @@ class CheetahPixelsConfig(CheetahConfig):
     frame_stack: int = 3
     action_repeat: int = 2
     camera: str = "side"
+    pixels: bool = True  # False: the same episodes without frames (demos, physics-only timing)
 
     def validate(self) -> None:
         if self.protocol not in PIXEL_PROTOCOLS:
@@ -177,6 +178,8 @@ def cheetah_run_pixels(config: CheetahPixelsConfig) -> core.Env:
 
     base = CheetahRun(dataclasses.replace(config, episode_length=config.physics_steps))
     repeated = wrappers.ActionRepeat(base, config.action_repeat)
+    if not config.pixels:
+        return repeated
     return wrappers.Pixels(repeated, config.camera, config.image_size, config.image_size, frame_stack=config.frame_stack)
 
 

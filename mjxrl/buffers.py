@@ -2,7 +2,9 @@
 
 :class:`EpisodeBuffer` stores whole fixed-length episodes of (state, action) so that a
 sampled transition (x_t, a_t, x_{t+1}) comes with its recurrent context: the episode's
-states before ``t``. Inserting past capacity overwrites the oldest episodes.
+states before ``t``. :class:`ReplayBuffer` stores single items of any pytree (an
+off-policy learner's transitions) and samples them uniformly. Inserting past capacity
+overwrites the oldest entries.
 """
 
 from __future__ import annotations
@@ -66,3 +68,44 @@ def sample_transitions(buffer: EpisodeBuffer, key: jax.Array, batch: int) -> tup
     fill the buffer before training)."""
     flat = jax.random.randint(key, (batch,), 0, jnp.maximum(buffer.size, 1) * buffer.horizon)
     return flat // buffer.horizon, flat % buffer.horizon
+
+
+@struct.dataclass
+class ReplayBuffer:
+    """``data``: a pytree whose leaves have ``capacity`` rows; ``size`` rows are valid,
+    ``cursor`` is where the next one goes."""
+
+    data: object
+    size: jax.Array
+    cursor: jax.Array
+
+    @property
+    def capacity(self) -> int:
+        """Rows the buffer holds."""
+        return jax.tree.leaves(self.data)[0].shape[0]
+
+
+def replay_buffer(capacity: int, example: object) -> ReplayBuffer:
+    """An empty buffer for ``capacity`` items shaped like ``example`` (one item, no batch axis)."""
+    if capacity < 1:
+        raise ValueError(f"capacity must be >= 1, got {capacity}")
+    data = jax.tree.map(lambda x: jnp.zeros((capacity,) + jnp.shape(x), jnp.asarray(x).dtype), example)
+    return ReplayBuffer(data=data, size=jnp.zeros((), jnp.int32), cursor=jnp.zeros((), jnp.int32))
+
+
+def add(buffer: ReplayBuffer, items: object) -> ReplayBuffer:
+    """Append a batch of items (every leaf with the same leading size, at most the capacity)."""
+    n = jax.tree.leaves(items)[0].shape[0]
+    if n > buffer.capacity:
+        raise ValueError(f"adding {n} items to a buffer of {buffer.capacity}")
+    idx = (buffer.cursor + jnp.arange(n)) % buffer.capacity
+    data = jax.tree.map(lambda d, x: d.at[idx].set(x.astype(d.dtype)), buffer.data, items)
+    return buffer.replace(data=data, size=jnp.minimum(buffer.size + n, buffer.capacity),
+                          cursor=(buffer.cursor + n) % buffer.capacity)
+
+
+def sample(buffer: ReplayBuffer, key: jax.Array, shape: tuple[int, ...]) -> object:
+    """Items drawn uniformly with replacement from the valid rows, leaves shaped ``shape + item``.
+    An empty buffer returns row 0 (callers fill the buffer before training)."""
+    idx = jax.random.randint(key, shape, 0, jnp.maximum(buffer.size, 1))
+    return jax.tree.map(lambda d: d[idx], buffer.data)

@@ -116,7 +116,8 @@ def make_chunk_fn(setup: Setup, axis_names: tuple[str, ...] = ()) -> Callable[[T
     # On several devices, keep the update's batch split like the rollout's: by sequence
     # (one exchange per iteration, as its order is unroll-major). Inside the seed vmap the
     # constraint applies per seed (vmap adds the unsplit seed axis).
-    split_batch = sharding.constraint(setup.mesh, 0, setup.program.source.batch_sequences)
+    sequences = setup.program.source.batch_sequences
+    split_batch = sharding.constraint(setup.mesh, 0, sequences) if sequences else None
     learner = setup.program.learner
 
     def iteration(ts: TrainState, _):

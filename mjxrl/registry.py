@@ -16,6 +16,7 @@ _ALGOS: dict[str, tuple[str, str, str]] = {
     "ppo": ("mjxrl.algos.ppo", "PPOConfig", "program"),
     "exploration": ("mjxrl.algos.exploration", "ExplorationConfig", "program"),
     "gail": ("mjxrl.algos.gail", "GAILConfig", "program"),
+    "ddpg": ("mjxrl.algos.ddpg", "DDPGConfig", "program"),
 }
 
 

@@ -1,0 +1,62 @@
+"""DDPG hyperparameters (one frozen dataclass; ``--set ddpg.<field>=...`` on the CLI)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+
+@dataclasses.dataclass(frozen=True)
+class DDPGConfig:
+    """Deep deterministic policy gradient (Lillicrap et al. 2016) with a device replay buffer.
+
+    Networks as Lillicrap et al. and Luck et al.: actor and critic 400-300 ReLU, the actor's
+    output squashed by tanh into [-1, 1], the action entering the critic with the
+    observation. Each iteration every env takes ``unroll_length`` steps into the replay
+    buffer, then ``grad_steps`` critic/actor steps run on minibatches drawn uniformly from it
+    (0: one per env step collected). Before ``warmup_steps`` transitions are stored, actions
+    are uniform random and nothing is trained.
+
+    Exploration: Ornstein-Uhlenbeck noise dx = theta (0 - x) dt + sigma dW per action
+    dimension, stepped exactly (x' = x e^(-theta dt) + sigma sqrt((1 - e^(-2 theta dt)) /
+    (2 theta)) N(0, 1)), reset to 0 at each episode start; Luck et al. use sigma 0.5,
+    theta 0.15 (the experiment sets them); the default is Lillicrap et al.'s 0.2. ``"gaussian"``:
+    independent N(0, sigma^2) per step.
+    """
+
+    actor_hidden: tuple[int, ...] = (400, 300)
+    critic_hidden: tuple[int, ...] = (400, 300)
+    activation: str = "relu"
+    actor_learning_rate: float = 1e-4
+    critic_learning_rate: float = 1e-3
+    discounting: float = 0.99
+    tau: float = 0.005  # target networks: polyak rate per gradient step
+    batch_size: int = 256
+    unroll_length: int = 1
+    grad_steps: int = 0
+    buffer_size: int = 1_000_000
+    warmup_steps: int = 10_000
+    exploration: Literal["ou", "gaussian"] = "ou"
+    noise_sigma: float = 0.2
+    ou_theta: float = 0.15
+    ou_dt: float = 1e-2
+    reward_scaling: float = 1.0
+    normalize_observations: bool = True
+    obs_key: str = "state"
+    max_grad_norm: float = 0.0  # 0: no clipping
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` on a value that cannot work."""
+        if self.exploration not in ("ou", "gaussian"):
+            raise ValueError(f"unknown exploration {self.exploration!r}; valid: ou, gaussian")
+        for name in ("actor_learning_rate", "critic_learning_rate", "ou_dt"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0 < self.tau <= 1 or not 0 <= self.discounting <= 1:
+            raise ValueError(f"tau must be in (0, 1] and discounting in [0, 1], got {self.tau}, {self.discounting}")
+        for name in ("batch_size", "unroll_length", "buffer_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("grad_steps", "warmup_steps", "noise_sigma", "ou_theta", "max_grad_norm"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
