@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mjxrl import core, demos, experts, render, rollout
+from mjxrl import core, demos, experts, render
 from mjxrl.envs import jaco, peg_insertion as peg
 
 STRING_TOLERANCE = 1e-3  # metres a limited string may stretch under the swinging peg
