@@ -106,11 +106,41 @@ def test_acting_adds_per_episode_noise_and_deterministic_acting_does_not():
     assert len({tuple(np.round(np.asarray(c1[i]), 6)) for i in range(4)}) == 4  # independent per env
 
 
+def test_value_critic_learns_its_dynamics_model_and_trains_through_it():
+    cfg, env, learner = _learner(critic="v", grad_steps=4)
+    state = learner.init(jax.random.PRNGKey(0))
+    assert state.dynamics is not None
+    batch = _batch(env, ready=True, grad_steps=4)
+    # a known, learnable next state: the stored next observation is a fixed linear map of this one
+    nxt = {"state": 0.5 * batch.samples["obs"]["state"] + 0.1}
+    batch = batch.replace(samples={**batch.samples, "next_obs": nxt})
+    update = jax.jit(learner.update)
+    errors = []
+    for i in range(30):
+        state, metrics = update(state, batch, jax.random.PRNGKey(i))
+        errors.append(float(metrics["dynamics_error"]))
+        assert np.isfinite(float(metrics["critic_loss"])) and np.isfinite(float(metrics["actor_q"]))
+    assert errors[-1] < 0.5 * errors[0], errors
+
+
+def test_trajopt_exploration_acts_within_bounds_and_off_the_actor():
+    cfg, env, learner = _learner(exploration="trajopt", horizon=3, lbfgs_iterations=5)
+    state = learner.init(jax.random.PRNGKey(0))
+    obs = {"state": jax.random.normal(jax.random.PRNGKey(1), (4, 4))}
+    act = jax.jit(lambda s, o, k: learner.act(s, o, learner.initial_carry((4,)), k))
+    planned, _, _ = act(state, obs, jax.random.PRNGKey(2))
+    greedy, _, _ = learner.act(state, obs, learner.initial_carry((4,)), jax.random.PRNGKey(2), True)
+    assert planned.shape == (4, env.action_size) and np.all(np.abs(np.asarray(planned)) <= 1.0)
+    assert np.any(np.abs(np.asarray(planned) - np.asarray(greedy)) > 1e-4)
+
+
 def test_bad_config_names_the_fix():
     with pytest.raises(ValueError, match="ddpg.obs_key 'pixels' is not an observation of this env; it has: state"):
         _learner(obs_key="pixels")
     with pytest.raises(ValueError, match="bad value 'param' for ddpg.exploration; valid: 'ou', 'gaussian'"):
         loops.make_config({"env_id": "PointMassEasy", "algo": "ddpg"}, {"exploration": "param"})
+    with pytest.raises(ValueError, match="dynamics_substate 3 does not divide the observation size 4"):
+        _learner(critic="v", dynamics_substate=3)
     with pytest.raises(ValueError, match="raise the buffer size"):
         loops.build(loops.make_config({"env_id": "PointMassEasy", "algo": "ddpg", "num_envs": 8},
                                       {**SMALL, "buffer_size": 4}, POINT_MASS))

@@ -21,7 +21,21 @@ class DDPGConfig:
     dimension, stepped exactly (x' = x e^(-theta dt) + sigma sqrt((1 - e^(-2 theta dt)) /
     (2 theta)) N(0, 1)), reset to 0 at each episode start; Luck et al. use sigma 0.5,
     theta 0.15 (the experiment sets them); the default is Lillicrap et al.'s 0.2. ``"gaussian"``:
-    independent N(0, sigma^2) per step.
+    independent N(0, sigma^2) per step. ``"trajopt"``: Luck et al.'s Alg. 1 (no noise): the
+    actor's ``horizon``-step plan through the learned dynamics, improved by
+    ``lbfgs_iterations`` L-BFGS steps on ``objective`` (``"q"``: f_Q, ``"final_q"``), first
+    action executed (:mod:`mjxrl.algos.latent.trajopt`).
+
+    Critic: ``"q"`` (Eq. 7) or ``"v"``, a value function learned through the dynamics model
+    (Eqs. 9-10: V(z') regressed on r(z') + gamma V'(Psi(z', pi'(z'))) at each stored
+    transition's reached state z' and reward; actor loss -V(Psi(z, pi(z))); assumes a
+    state-dependent reward, as the paper). A dynamics model (MLP ``dynamics_hidden``, Eq. 5,
+    its own Adam at ``dynamics_learning_rate``) is learned on the replayed minibatches whenever
+    the critic is ``"v"`` or exploration is ``"trajopt"``. ``dynamics_substate``: the size of
+    the newest frame's part of a stacked observation (20 for 3 stacked 20-d latents): the
+    model predicts it and the stack rotates (Eq. 4); 0 predicts the whole next observation.
+    With a stacked latent, turn ``normalize_observations`` off (the rotation moves raw
+    sub-states).
     """
 
     actor_hidden: tuple[int, ...] = (400, 300)
@@ -36,7 +50,7 @@ class DDPGConfig:
     grad_steps: int = 0
     buffer_size: int = 1_000_000
     warmup_steps: int = 10_000
-    exploration: Literal["ou", "gaussian"] = "ou"
+    exploration: Literal["ou", "gaussian", "trajopt"] = "ou"
     noise_sigma: float = 0.2
     ou_theta: float = 0.15
     ou_dt: float = 1e-2
@@ -44,19 +58,33 @@ class DDPGConfig:
     normalize_observations: bool = True
     obs_key: str = "state"
     max_grad_norm: float = 0.0  # 0: no clipping
+    critic: Literal["q", "v"] = "q"
+    dynamics_hidden: tuple[int, ...] = (400, 400)
+    dynamics_learning_rate: float = 1e-3
+    dynamics_substate: int = 0
+    horizon: int = 10
+    objective: Literal["q", "final_q"] = "q"
+    lbfgs_iterations: int = 20
+
+    @property
+    def uses_dynamics(self) -> bool:
+        """Whether a dynamics model is learned (a V critic or trajectory optimisation needs one)."""
+        return self.critic == "v" or self.exploration == "trajopt"
 
     def validate(self) -> None:
         """Raise ``ValueError`` on a value that cannot work."""
-        if self.exploration not in ("ou", "gaussian"):
-            raise ValueError(f"unknown exploration {self.exploration!r}; valid: ou, gaussian")
-        for name in ("actor_learning_rate", "critic_learning_rate", "ou_dt"):
+        if self.exploration not in ("ou", "gaussian", "trajopt"):
+            raise ValueError(f"unknown exploration {self.exploration!r}; valid: ou, gaussian, trajopt")
+        if self.critic not in ("q", "v"):
+            raise ValueError(f"unknown critic {self.critic!r}; valid: q, v")
+        for name in ("actor_learning_rate", "critic_learning_rate", "ou_dt", "dynamics_learning_rate"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.tau <= 1 or not 0 <= self.discounting <= 1:
             raise ValueError(f"tau must be in (0, 1] and discounting in [0, 1], got {self.tau}, {self.discounting}")
-        for name in ("batch_size", "unroll_length", "buffer_size"):
+        for name in ("batch_size", "unroll_length", "buffer_size", "horizon", "lbfgs_iterations"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("grad_steps", "warmup_steps", "noise_sigma", "ou_theta", "max_grad_norm"):
+        for name in ("grad_steps", "warmup_steps", "noise_sigma", "ou_theta", "max_grad_norm", "dynamics_substate"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -6,12 +6,17 @@
   exploration noise; the carry is the noise process's state per env (zeros at an episode
   start), so Ornstein-Uhlenbeck noise is correlated within an episode and independent
   across envs.
+  With ``exploration="trajopt"`` the carry is unused and the action is Alg. 1's: the
+  actor's plan through the learned dynamics, improved by L-BFGS against the critic.
 * ``update(state, batch, key)``: ``batch`` is a :class:`mjxrl.program.ReplayBatch`:
   ``grad_steps`` minibatches of stored transitions (``obs``, ``action``, ``reward``,
   ``discount``, ``next_obs``), the iteration's fresh observations (they update the
   observation statistics) and ``ready`` (false during warm-up: nothing is trained). Each
-  step: the critic regresses Q(s, a) on r + gamma d Q'(s', mu'(s')), the actor ascends
-  Q(s, mu(s)), then the targets move by ``tau`` towards the online networks.
+  step: the dynamics model (when one is learned) regresses the next observation, the
+  critic regresses Q(s, a) on r + gamma d Q'(s', mu'(s')) (or, ``critic="v"``, V(s') on
+  r + gamma d V'(Psi(s', mu'(s'))), r being the reward of s'), the actor ascends Q(s, mu(s))
+  (or V(Psi(s, mu(s)))),
+  then the targets move by ``tau`` towards the online networks.
 
 Observation statistics (Brax's ``running_statistics``) live in the state and normalise
 the inputs of all four networks.
@@ -31,6 +36,7 @@ from mjxrl import learner as learner_lib
 from mjxrl import nets, optim
 from mjxrl.algos.ddpg import noise
 from mjxrl.algos.ddpg.config import DDPGConfig
+from mjxrl.algos.latent import models, trajopt
 
 
 @struct.dataclass
@@ -45,6 +51,8 @@ class DDPGState:
     critic_opt: Any
     normalizer: running_statistics.RunningStatisticsState
     grad_steps: jax.Array
+    dynamics: Any = None  # the dynamics model's parameters (None unless one is learned)
+    dynamics_opt: Any = None
 
 
 def optimizer(learning_rate: float, max_grad_norm: float) -> optax.GradientTransformation:
@@ -64,10 +72,17 @@ def make(config: DDPGConfig, obs_spec: Any, action_size: int) -> learner_lib.Lea
         raise ValueError(f"ddpg.obs_key {config.obs_key!r} is not an observation of this env; it has: "
                          f"{', '.join(sorted(obs_spec))}")
     obs_size = obs_spec[config.obs_key].shape[-1]
+    sub = config.dynamics_substate or obs_size
+    if obs_size % sub:
+        raise ValueError(f"ddpg.dynamics_substate {config.dynamics_substate} does not divide the observation size "
+                         f"{obs_size}; set it to one frame's part of the stack, or 0")
     actor = nets.MLP(config.actor_hidden, action_size, config.activation)
     critic = nets.MLP(config.critic_hidden, 1, config.activation)
+    dyn = models.Dynamics(latent_size=sub, hidden=config.dynamics_hidden)
     actor_opt = optimizer(config.actor_learning_rate, config.max_grad_norm)
     critic_opt = optimizer(config.critic_learning_rate, config.max_grad_norm)
+    dyn_opt = optimizer(config.dynamics_learning_rate, config.max_grad_norm)
+    value_critic = config.critic == "v"
 
     def features(normalizer, obs) -> jax.Array:
         x = obs[config.obs_key]
@@ -76,25 +91,47 @@ def make(config: DDPGConfig, obs_spec: Any, action_size: int) -> learner_lib.Lea
     def mu(params, x):
         return jnp.tanh(actor.apply(params, x))
 
-    def q(params, x, a):
+    def psi(params, x, a):  # Eq. 4: the whole next observation
+        return models.predict(dyn, params, x, a)
+
+    def q(params, x, a, dynamics=None):
+        """The critic as a function of (state, action): Q, or V after the dynamics' step."""
+        if value_critic:
+            return critic.apply(params, psi(dynamics, x, a))[..., 0]
         return critic.apply(params, jnp.concatenate([x, a], axis=-1))[..., 0]
 
     def init(key):
-        k_actor, k_critic = jax.random.split(key)
+        k_actor, k_critic, k_dyn = jax.random.split(key, 3)
         pa = actor.init(k_actor, jnp.zeros((1, obs_size)))
-        pc = critic.init(k_critic, jnp.zeros((1, obs_size + action_size)))
+        pc = critic.init(k_critic, jnp.zeros((1, obs_size if value_critic else obs_size + action_size)))
+        pd = dyn.init(k_dyn, jnp.zeros((1, obs_size)), jnp.zeros((1, action_size))) if config.uses_dynamics else None
         return DDPGState(actor=pa, critic=pc, target_actor=pa, target_critic=pc, actor_opt=actor_opt.init(pa),
                          critic_opt=critic_opt.init(pc),
                          normalizer=running_statistics.init_state(jax.ShapeDtypeStruct((obs_size,), jnp.float32)),
-                         grad_steps=jnp.zeros((), jnp.int32))
+                         grad_steps=jnp.zeros((), jnp.int32), dynamics=pd,
+                         dynamics_opt=dyn_opt.init(pd) if pd is not None else None)
 
     def initial_carry(batch_shape):
         return noise.initial(batch_shape, action_size)
 
+    def planned(state, x):
+        """Alg. 1 for each env's state (vmapped): the first action of the optimised plan."""
+
+        def one(z):
+            first, _ = trajopt.explore(lambda s: mu(state.actor, s), lambda s, a: q(state.critic, s, a, state.dynamics),
+                                       lambda s, a: psi(state.dynamics, s, a), z, config.horizon, config.objective,
+                                       iterations=config.lbfgs_iterations)
+            return first
+
+        return jax.vmap(one)(x.reshape(-1, obs_size)).reshape(x.shape[:-1] + (action_size,))
+
     def act(state, obs, carry, key, deterministic=False):
-        a = mu(state.actor, features(state.normalizer, obs))
+        x = features(state.normalizer, obs)
+        a = mu(state.actor, x)
         if deterministic:
             return a, None, carry
+        if config.exploration == "trajopt":
+            return planned(state, x), None, carry
         if config.exploration == "ou":
             carry = noise.ou_step(carry, key, config.ou_theta, config.noise_sigma, config.ou_dt)
         else:
@@ -102,27 +139,45 @@ def make(config: DDPGConfig, obs_spec: Any, action_size: int) -> learner_lib.Lea
         return jnp.clip(a + carry, -1.0, 1.0), None, carry
 
     def critic_loss(pc, data):
-        target_actor, target_critic, x, a, r, d, x_next = data
-        y = r * config.reward_scaling + config.discounting * d * q(target_critic, x_next, mu(target_actor, x_next))
-        err = q(pc, x, a) - jax.lax.stop_gradient(y)
+        target_actor, target_critic, pd, x, a, r, d, x_next = data
+        if value_critic:
+            # Eq. 9 at the state the step reached, whose reward is the stored one (the reward is
+            # a function of the state): V(s') on r(s') + gamma d V'(Psi(s', pi'(s'))); off-policy,
+            # as nothing depends on the action that led there
+            y = r * config.reward_scaling + config.discounting * d * q(target_critic, x_next, mu(target_actor, x_next), pd)
+            pred = critic.apply(pc, x_next)[..., 0]
+        else:  # Eq. 7
+            y = r * config.reward_scaling + config.discounting * d * q(target_critic, x_next, mu(target_actor, x_next))
+            pred = q(pc, x, a)
+        err = pred - jax.lax.stop_gradient(y)
         return jnp.mean(err * err), {"critic_loss": jnp.mean(err * err), "q_target": jnp.mean(y)}
 
     def actor_loss(pa, data):
-        pc, x = data
-        value = q(pc, x, mu(pa, x))
+        pc, pd, x = data
+        value = q(pc, x, mu(pa, x), pd)  # Eq. 6, or Eq. 10 through the dynamics
         return -jnp.mean(value), {"actor_q": jnp.mean(value)}
+
+    def dynamics_loss(pd, data):
+        x, a, x_next = data
+        return models.dynamics_loss(dyn, pd, x, a, x_next[..., -sub:])
 
     def grad_step(state, mb):
         x, x_next = features(state.normalizer, mb["obs"]), features(state.normalizer, mb["next_obs"])
+        metrics = {}
+        if config.uses_dynamics:
+            (pd, od), m_dyn = optim.step(dyn_opt, dynamics_loss, state.dynamics, state.dynamics_opt,
+                                         (x, mb["action"], x_next))
+            state = state.replace(dynamics=pd, dynamics_opt=od)
+            metrics["dynamics_error"] = m_dyn["dynamics_error"]
         (pc, oc), m_critic = optim.step(critic_opt, critic_loss, state.critic, state.critic_opt,
-                                        (state.target_actor, state.target_critic, x, mb["action"], mb["reward"],
-                                         mb["discount"], x_next))
-        (pa, oa), m_actor = optim.step(actor_opt, actor_loss, state.actor, state.actor_opt, (pc, x))
+                                        (state.target_actor, state.target_critic, state.dynamics, x, mb["action"],
+                                         mb["reward"], mb["discount"], x_next))
+        (pa, oa), m_actor = optim.step(actor_opt, actor_loss, state.actor, state.actor_opt, (pc, state.dynamics, x))
         state = state.replace(actor=pa, critic=pc, actor_opt=oa, critic_opt=oc,
                               target_actor=polyak(state.target_actor, pa, config.tau),
                               target_critic=polyak(state.target_critic, pc, config.tau),
                               grad_steps=state.grad_steps + 1)
-        return state, {"critic_loss": m_critic["critic_loss"], "q_target": m_critic["q_target"],
+        return state, {**metrics, "critic_loss": m_critic["critic_loss"], "q_target": m_critic["q_target"],
                        "actor_q": m_actor["actor_q"], "critic_grad_norm": m_critic["grad_norm"],
                        "actor_grad_norm": m_actor["grad_norm"]}
 
