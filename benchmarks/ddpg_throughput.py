@@ -10,7 +10,9 @@ Rows (``kind``):
 * ``explore``: wall time of one exploration action for a batch of envs: Alg. 1 (actor plan
   through the latent dynamics, 20 L-BFGS iterations on f_Q, first action;
   ``mjxrl.algos.latent.trajopt.explore`` vmapped) against the actor plus Ornstein-Uhlenbeck
-  noise on the same batch (DDPG's default exploration): ``ratio`` = trajopt / OU latency.
+  noise on the same batch (DDPG's default exploration): ``ratio`` = trajopt / OU latency; at
+  two line-search bounds, with the mean f_Q gain over the actor's plan (random networks of the
+  paper's sizes: the cost, not the benefit, is what this row measures).
 
     python -m benchmarks.ddpg_throughput --out benchmarks/results/cpu_ddpg_throughput.json
 """
@@ -104,7 +106,7 @@ def update_row(obs_size: int, grad_steps: int, batch: int) -> dict[str, Any]:
             "reference": "the same DDPG step written directly (flax MLPs, optax.adam, lax.scan)", "rates_per_round": rounds}
 
 
-def explore_row(num_envs: int, horizon: int, iterations: int = 20) -> dict[str, Any]:
+def explore_row(num_envs: int, horizon: int, iterations: int = 20, linesearch_steps: int = 8) -> dict[str, Any]:
     k = jax.random.split(jax.random.PRNGKey(0), 4)
     latent = 3 * models.LATENT_SIZE
     actor_net, critic_net = nets.MLP((400, 300), ACTION_SIZE, "relu"), nets.MLP((400, 300), 1, "relu")
@@ -115,7 +117,8 @@ def explore_row(num_envs: int, horizon: int, iterations: int = 20) -> dict[str, 
     critic = lambda z, a: critic_net.apply(pc, jnp.concatenate([z, a]))[0]  # noqa: E731
     dynamics = lambda z, a: models.predict(dyn, pd, z, a)  # noqa: E731
     zs = jax.random.normal(k[3], (num_envs, latent))
-    explore = jax.jit(jax.vmap(lambda z: trajopt.explore(actor, critic, dynamics, z, horizon, "q", iterations=iterations)))
+    explore = jax.jit(jax.vmap(lambda z: trajopt.explore(actor, critic, dynamics, z, horizon, "q", iterations=iterations,
+                                                                linesearch_steps=linesearch_steps)))
     decay, scale = noise.ou_coefficients(0.15, 0.5, 1e-2)
     ou = jax.jit(lambda z, x, key: jnp.clip(jax.vmap(actor)(z) + decay * x + scale * jax.random.normal(key, x.shape), -1, 1))
     x0 = jnp.zeros((num_envs, ACTION_SIZE))
@@ -124,10 +127,13 @@ def explore_row(num_envs: int, horizon: int, iterations: int = 20) -> dict[str, 
         rounds["trajopt"].append(_time(explore, zs))
         rounds["ou"].append(_time(ou, zs, x0, jax.random.PRNGKey(1)))
     t_opt, t_ou = float(np.median(rounds["trajopt"])), float(np.median(rounds["ou"]))
+    info = explore(zs)[1]
+    gain = float(jnp.mean(info["objective_end"] - info["objective_start"]))
     return {"kind": "explore", "num_envs": num_envs, "horizon": horizon, "lbfgs_iterations": iterations,
+            "linesearch_steps": linesearch_steps,
             "latent_size": latent, "trajopt_ms": 1e3 * t_opt, "reference_ou_ms": 1e3 * t_ou,
             "ratio": float(np.median(np.asarray(rounds["trajopt"]) / np.asarray(rounds["ou"]))),
-            "trajopt_actions_per_s": num_envs / t_opt,
+            "trajopt_actions_per_s": num_envs / t_opt, "mean_objective_gain": gain,
             "reference": "actor + Ornstein-Uhlenbeck noise on the same batch", "times_per_round_s": rounds}
 
 
@@ -137,7 +143,8 @@ def _print(r: dict[str, Any]) -> None:
               f"bare {r['reference_grad_steps_per_s']:>8,.0f}  ({r['ratio']:.2f}x)", flush=True)
     else:
         print(f"explore {r['num_envs']:>4} envs  H {r['horizon']:>2}  trajopt {r['trajopt_ms']:>8.1f} ms  "
-              f"actor+OU {r['reference_ou_ms']:>6.2f} ms  ({r['ratio']:,.0f}x)  {r['trajopt_actions_per_s']:,.0f} actions/s",
+              f"actor+OU {r['reference_ou_ms']:>6.2f} ms  ({r['ratio']:,.0f}x)  {r['trajopt_actions_per_s']:,.0f} actions/s  "
+              f"line search <= {r['linesearch_steps']}  f_Q gain {r['mean_objective_gain']:.3f}",
               flush=True)
 
 
@@ -149,6 +156,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--envs", default="8,64,256", help="env batches of the exploration rows")
     p.add_argument("--horizons", default="1,5,10", help="planning horizons of the exploration rows")
+    p.add_argument("--linesearch-steps", default="8,20", help="line-search bounds of the exploration rows (optax: 20)")
     args = p.parse_args(argv)
     base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(), "commit": source_commit(),
             "command": " ".join(["python -m benchmarks.ddpg_throughput"] + (sys.argv[1:] if argv is None else argv))}
@@ -164,7 +172,8 @@ def main(argv: list[str] | None = None) -> None:
         add(update_row(obs_size, args.grad_steps, args.batch))
     for n in [int(x) for x in args.envs.split(",") if x]:
         for h in [int(x) for x in args.horizons.split(",") if x]:
-            add(explore_row(n, h))
+            for ls in [int(x) for x in args.linesearch_steps.split(",") if x]:
+                add(explore_row(n, h, linesearch_steps=ls))
     print(f"wrote {args.out}")
 
 

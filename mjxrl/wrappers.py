@@ -167,6 +167,60 @@ class Pixels(Wrapper):
         return new.replace(obs=dict(new.obs, pixels=stack))
 
 
+@struct.dataclass
+class EmbedTask:
+    """An episode's task fields plus the observation :class:`Embed` took out of ``obs``."""
+
+    inner: Any
+    hidden: jax.Array
+
+    def __getattr__(self, name):  # ``state.task.goal`` keeps working under the wrapper
+        if name in ("inner", "hidden"):
+            raise AttributeError(name)
+        return getattr(self.inner, name)
+
+
+class Embed(Wrapper):
+    """``obs[out_key] = embed(obs[in_key])`` at every reset and step: a frozen encoder's view
+    of an observation (e.g. the latent of a pixel stack, :mod:`mjxrl.algos.latent`), so an
+    off-policy learner stores and learns from the small embedding. With ``drop_input`` the
+    observation loses ``in_key`` (a replay buffer then never holds the frames); the env state
+    keeps it in ``state.task.hidden`` for the wrapped env's next step (a frame stack needs it).
+
+    ``embed`` is a pure function of one observation array (parameters closed over); the
+    env's dynamics and other observations are unchanged.
+    """
+
+    def __init__(self, env: core.Env, embed: Callable[[jax.Array], jax.Array], in_key: str = "pixels",
+                 out_key: str = "latent", drop_input: bool = True):
+        super().__init__(env)
+        self.embed, self.in_key, self.out_key, self.drop_input = embed, in_key, out_key, drop_input
+
+    def _view(self, state: core.EnvState) -> core.EnvState:
+        obs = dict(state.obs)
+        if self.in_key not in obs:
+            raise ValueError(f"Embed: the env has no observation {self.in_key!r}; it has: {', '.join(sorted(obs))}")
+        obs[self.out_key] = self.embed(obs[self.in_key])
+        if not self.drop_input:
+            return state.replace(obs=obs)
+        hidden = obs.pop(self.in_key)
+        return state.replace(obs=obs, task=EmbedTask(state.task, hidden))
+
+    def reset(self, key: jax.Array) -> core.EnvState:
+        return self._view(self.env.reset(key))
+
+    def reset_to(self, start: Any, key: jax.Array) -> core.EnvState:
+        """The wrapped env's ``reset_to``, embedded."""
+        return self._view(self.env.reset_to(start, key))
+
+    def step(self, state: core.EnvState, action: jax.Array) -> core.EnvState:
+        obs = {k: v for k, v in state.obs.items() if k != self.out_key}
+        task = state.task
+        if self.drop_input:
+            obs[self.in_key], task = task.hidden, task.inner
+        return self._view(self.env.step(state.replace(obs=obs, task=task), action))
+
+
 def _default_randomiser(scene: render.Scene, key: jax.Array, config: render.RandomiseConfig) -> render.Appearance:
     return render.randomise(scene, key, config)
 

@@ -127,3 +127,38 @@ def test_exploration_improves_the_q_objective_over_the_actors_plan():
         assert np.all(gain >= 0) and np.mean(gain > 1e-4) >= 0.75, (name, gain)
     with pytest.raises(ValueError, match="unknown objective 'v'; valid: q, r\\+q, final_q"):
         trajopt.objective("v", critic, None, dynamics, zs[0], jnp.zeros((3, 2)))
+
+
+def test_a_frozen_encoder_embeds_the_pixel_cheetah_for_a_learner():
+    """Frames of random CheetahRunPixels steps train the autoencoder; ``wrappers.Embed`` then
+    gives the env a ``latent`` observation (3 unit vectors) in place of its pixels, and the
+    hidden frame stack keeps shifting underneath."""
+    from mjxrl import core, wrappers
+
+    env = core.make("CheetahRunPixels", impl="native")
+
+    @jax.jit
+    def frames(key):
+        def body(s, a):
+            s = env.step(s, a)
+            return s, s.obs["pixels"][..., -3:]
+
+        return jax.lax.scan(body, env.reset(key), jnp.sin(jnp.arange(12.0)[:, None] + jnp.arange(6.0)))[1]
+
+    enc, params, metrics = models.train_autoencoder(frames(jax.random.PRNGKey(0))[None], jax.random.PRNGKey(1),
+                                                    steps=30, batch_size=8, channels=(8, 8, 8))
+    assert float(metrics["reconstruction"][-1]) < float(metrics["reconstruction"][0])
+    embedded = wrappers.Embed(env, lambda px: models.embed_stack(enc, params, px))
+
+    @jax.jit
+    def two(key):
+        e0 = embedded.reset(key)
+        return e0, embedded.step(e0, jnp.ones(6))
+
+    e0, e1 = two(jax.random.PRNGKey(2))
+    assert "pixels" not in e1.obs and e1.obs["latent"].shape == (60,) and "state" in e1.obs
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(e1.obs["latent"]).reshape(3, 20), axis=1), 1.0, rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(e1.task.hidden[..., :6]), np.asarray(e0.task.hidden[..., 3:]))
+    np.testing.assert_allclose(e1.obs["latent"][:40], e0.obs["latent"][20:], atol=1e-6)  # the stack's embedding shifts too
+    with pytest.raises(ValueError, match="the env has no observation 'rgb'; it has: pixels, state"):
+        wrappers.Embed(env, lambda x: x, in_key="rgb").reset(jax.random.PRNGKey(0))

@@ -65,6 +65,7 @@ class DDPGConfig:
     horizon: int = 10
     objective: Literal["q", "final_q"] = "q"
     lbfgs_iterations: int = 20
+    lbfgs_linesearch_steps: int = 8  # evaluations per line search at most (benchmarks/NOTES.md ddpg_throughput)
 
     @property
     def uses_dynamics(self) -> bool:
@@ -82,7 +83,8 @@ class DDPGConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if not 0 < self.tau <= 1 or not 0 <= self.discounting <= 1:
             raise ValueError(f"tau must be in (0, 1] and discounting in [0, 1], got {self.tau}, {self.discounting}")
-        for name in ("batch_size", "unroll_length", "buffer_size", "horizon", "lbfgs_iterations"):
+        for name in ("batch_size", "unroll_length", "buffer_size", "horizon", "lbfgs_iterations",
+                     "lbfgs_linesearch_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("grad_steps", "warmup_steps", "noise_sigma", "ou_theta", "max_grad_norm", "dynamics_substate"):

@@ -120,7 +120,8 @@ def make(config: DDPGConfig, obs_spec: Any, action_size: int) -> learner_lib.Lea
         def one(z):
             first, _ = trajopt.explore(lambda s: mu(state.actor, s), lambda s, a: q(state.critic, s, a, state.dynamics),
                                        lambda s, a: psi(state.dynamics, s, a), z, config.horizon, config.objective,
-                                       iterations=config.lbfgs_iterations)
+                                       iterations=config.lbfgs_iterations,
+                                       linesearch_steps=config.lbfgs_linesearch_steps)
             return first
 
         return jax.vmap(one)(x.reshape(-1, obs_size)).reshape(x.shape[:-1] + (action_size,))

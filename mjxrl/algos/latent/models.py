@@ -128,3 +128,37 @@ def dynamics_loss(dynamics: Dynamics, params, z: jax.Array, action: jax.Array, z
     """Eq. 5 averaged over a batch: ``||Psi_bar(z_t, a_t) - E(Im_{t+1})||``."""
     err = jnp.linalg.norm(dynamics.apply(params, z, action) - z_next_newest, axis=-1)
     return jnp.mean(err), {"dynamics_error": jnp.mean(err)}
+
+
+def train_autoencoder(episodes: jax.Array, key: jax.Array, steps: int = 2000, batch_size: int = 64,
+                      learning_rate: float = 1e-3, margin: float = 0.5, channels: Sequence[int] = (32, 32, 32),
+                      latent_size: int = LATENT_SIZE) -> tuple[Encoder, dict, dict[str, jax.Array]]:
+    """Fit the time-contrastive autoencoder to ``episodes`` (frames ``[N, T, H, W, 3]``, uint8
+    or [0, 1] floats; T >= 2) with Adam: each example is a frame, its successor and a frame
+    drawn uniformly from all episodes. Returns (encoder, its params, per-step metrics); freeze
+    the encoder (close over the params) to embed observations for a learner."""
+    n, t, h, w, _ = episodes.shape
+    if t < 2:
+        raise ValueError(f"the time-contrastive loss needs episodes of >= 2 frames, got {t}")
+    if h != w or h % 2 ** len(channels):
+        raise ValueError(f"frames must be square with a size divisible by {2 ** len(channels)}, got {h}x{w}")
+    from mjxrl import optim  # the engine's SGD helper (no import cycle: optim imports no algorithm)
+    import optax
+
+    encoder, decoder = Encoder(latent_size, channels), Decoder(h, channels)
+    k_enc, k_dec, k_train = jax.random.split(key, 3)
+    params = {"encoder": encoder.init(k_enc, episodes[0, :1]), "decoder": decoder.init(k_dec, jnp.zeros((1, latent_size)))}
+    opt = optax.adam(learning_rate)
+
+    def sample(k):
+        k_ep, k_t, k_rep, k_rt = jax.random.split(k, 4)
+        ep = jax.random.randint(k_ep, (batch_size,), 0, n)
+        step = jax.random.randint(k_t, (batch_size,), 0, t - 1)
+        rep, rstep = jax.random.randint(k_rep, (batch_size,), 0, n), jax.random.randint(k_rt, (batch_size,), 0, t)
+        return episodes[ep, step], episodes[ep, step + 1], episodes[rep, rstep]
+
+    def loss(p, mb):
+        return autoencoder_loss(encoder, decoder, p, *mb, margin=margin)
+
+    params, _, metrics = jax.jit(lambda p: optim.sampled(opt, loss, p, opt.init(p), sample, k_train, steps))(params)
+    return encoder, params["encoder"], metrics

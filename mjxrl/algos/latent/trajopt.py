@@ -71,11 +71,14 @@ def objective(name: str, critic: Critic, reward: Reward | None, dynamics: Dynami
 
 
 def optimise(f: Callable[[jax.Array], jax.Array], actions0: jax.Array, iterations: int = 20,
-             memory_size: int = 10) -> tuple[jax.Array, jax.Array, jax.Array]:
+             memory_size: int = 10, linesearch_steps: int = 8) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Maximise ``f(actions)`` over actions in [-1, 1] from ``actions0`` with ``iterations``
-    L-BFGS steps (zoom line search) on ``u = atanh(actions)``. Returns (best actions, f at
-    them, f at ``actions0``); the best is the start's when no step improved on it."""
-    solver = optax.lbfgs(memory_size=memory_size)
+    L-BFGS steps on ``u = atanh(actions)``, each with a zoom line search of at most
+    ``linesearch_steps`` evaluations (under ``vmap`` every env pays the longest search, so
+    this bounds an action's cost; optax's default is 20). Returns (best actions, f at them,
+    f at ``actions0``); the best is the start's when no step improved on it."""
+    solver = optax.lbfgs(memory_size=memory_size,
+                         linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=linesearch_steps))
     neg = lambda u: -f(jnp.tanh(u))  # noqa: E731
     u0 = jnp.arctanh(jnp.clip(actions0, -_EDGE, _EDGE))
     value_and_grad = optax.value_and_grad_from_state(neg)
@@ -93,10 +96,11 @@ def optimise(f: Callable[[jax.Array], jax.Array], actions0: jax.Array, iteration
 
 
 def explore(actor: Actor, critic: Critic, dynamics: Dynamics, z0: jax.Array, horizon: int, name: str = "q",
-            reward: Reward | None = None, iterations: int = 20) -> tuple[jax.Array, dict[str, jax.Array]]:
+            reward: Reward | None = None, iterations: int = 20,
+            linesearch_steps: int = 8) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Alg. 1 for one latent state: the first action of the optimised H-step plan, and
     ``{"objective_start", "objective_end"}`` (the plan's value before and after)."""
     plan = actor_plan(actor, dynamics, z0, horizon)
     f = lambda acts: objective(name, critic, reward, dynamics, z0, acts)  # noqa: E731
-    best, end, start = optimise(f, plan, iterations)
+    best, end, start = optimise(f, plan, iterations, linesearch_steps=linesearch_steps)
     return best[0], {"objective_start": start, "objective_end": end}
