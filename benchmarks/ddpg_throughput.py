@@ -11,7 +11,8 @@ Rows (``kind``):
   through the latent dynamics, 20 L-BFGS iterations on f_Q, first action;
   ``mjxrl.algos.latent.trajopt.explore`` vmapped) against the actor plus Ornstein-Uhlenbeck
   noise on the same batch (DDPG's default exploration): ``ratio`` = trajopt / OU latency; at
-  two line-search bounds, with the mean f_Q gain over the actor's plan (random networks of the
+  two line-search bounds and two plan batchings (one vmap over all envs, or one env at a time
+  through ``lax.map``), with the mean f_Q gain over the actor's plan (random networks of the
   paper's sizes: the cost, not the benefit, is what this row measures).
 
     python -m benchmarks.ddpg_throughput --out benchmarks/results/cpu_ddpg_throughput.json
@@ -20,6 +21,7 @@ Rows (``kind``):
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 import time
@@ -106,7 +108,8 @@ def update_row(obs_size: int, grad_steps: int, batch: int) -> dict[str, Any]:
             "reference": "the same DDPG step written directly (flax MLPs, optax.adam, lax.scan)", "rates_per_round": rounds}
 
 
-def explore_row(num_envs: int, horizon: int, iterations: int = 20, linesearch_steps: int = 8) -> dict[str, Any]:
+def explore_row(num_envs: int, horizon: int, iterations: int = 20, linesearch_steps: int = 8,
+                plan_batch: int = 0) -> dict[str, Any]:
     k = jax.random.split(jax.random.PRNGKey(0), 4)
     latent = 3 * models.LATENT_SIZE
     actor_net, critic_net = nets.MLP((400, 300), ACTION_SIZE, "relu"), nets.MLP((400, 300), 1, "relu")
@@ -114,11 +117,18 @@ def explore_row(num_envs: int, horizon: int, iterations: int = 20, linesearch_st
     pa, pc = actor_net.init(k[0], jnp.zeros((1, latent))), critic_net.init(k[1], jnp.zeros((1, latent + ACTION_SIZE)))
     pd = dyn.init(k[2], jnp.zeros((1, latent)), jnp.zeros((1, ACTION_SIZE)))
     actor = lambda z: jnp.tanh(actor_net.apply(pa, z))  # noqa: E731
-    critic = lambda z, a: critic_net.apply(pc, jnp.concatenate([z, a]))[0]  # noqa: E731
-    dynamics = lambda z, a: models.predict(dyn, pd, z, a)  # noqa: E731
     zs = jax.random.normal(k[3], (num_envs, latent))
-    explore = jax.jit(jax.vmap(lambda z: trajopt.explore(actor, critic, dynamics, z, horizon, "q", iterations=iterations,
-                                                                linesearch_steps=linesearch_steps)))
+
+    def plan(params, z):
+        pa, pc, pd = params
+        return trajopt.explore(lambda s: jnp.tanh(actor_net.apply(pa, s)),
+                               lambda s, a: critic_net.apply(pc, jnp.concatenate([s, a]))[0],
+                               lambda s, a: models.predict(dyn, pd, s, a), z, horizon, "q", iterations=iterations,
+                               linesearch_steps=linesearch_steps)
+
+    # the networks are arguments, as the learner's state is (closed-over constants run slower on XLA:CPU)
+    explore_fn = jax.jit(lambda p, zs: jax.lax.map(lambda z: plan(p, z), zs, batch_size=plan_batch or num_envs))
+    explore = functools.partial(explore_fn, (pa, pc, pd))
     decay, scale = noise.ou_coefficients(0.15, 0.5, 1e-2)
     ou = jax.jit(lambda z, x, key: jnp.clip(jax.vmap(actor)(z) + decay * x + scale * jax.random.normal(key, x.shape), -1, 1))
     x0 = jnp.zeros((num_envs, ACTION_SIZE))
@@ -130,7 +140,7 @@ def explore_row(num_envs: int, horizon: int, iterations: int = 20, linesearch_st
     info = explore(zs)[1]
     gain = float(jnp.mean(info["objective_end"] - info["objective_start"]))
     return {"kind": "explore", "num_envs": num_envs, "horizon": horizon, "lbfgs_iterations": iterations,
-            "linesearch_steps": linesearch_steps,
+            "linesearch_steps": linesearch_steps, "plan_batch": plan_batch or num_envs,
             "latent_size": latent, "trajopt_ms": 1e3 * t_opt, "reference_ou_ms": 1e3 * t_ou,
             "ratio": float(np.median(np.asarray(rounds["trajopt"]) / np.asarray(rounds["ou"]))),
             "trajopt_actions_per_s": num_envs / t_opt, "mean_objective_gain": gain,
@@ -144,7 +154,7 @@ def _print(r: dict[str, Any]) -> None:
     else:
         print(f"explore {r['num_envs']:>4} envs  H {r['horizon']:>2}  trajopt {r['trajopt_ms']:>8.1f} ms  "
               f"actor+OU {r['reference_ou_ms']:>6.2f} ms  ({r['ratio']:,.0f}x)  {r['trajopt_actions_per_s']:,.0f} actions/s  "
-              f"line search <= {r['linesearch_steps']}  f_Q gain {r['mean_objective_gain']:.3f}",
+              f"line search <= {r['linesearch_steps']}  plan batch {r['plan_batch']}  f_Q gain {r['mean_objective_gain']:.3f}",
               flush=True)
 
 
@@ -157,6 +167,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--envs", default="8,64,256", help="env batches of the exploration rows")
     p.add_argument("--horizons", default="1,5,10", help="planning horizons of the exploration rows")
     p.add_argument("--linesearch-steps", default="8,20", help="line-search bounds of the exploration rows (optax: 20)")
+    p.add_argument("--plan-batches", default="0,1", help="envs planned per vmap (0: all) in the exploration rows")
     args = p.parse_args(argv)
     base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(), "commit": source_commit(),
             "command": " ".join(["python -m benchmarks.ddpg_throughput"] + (sys.argv[1:] if argv is None else argv))}
@@ -173,7 +184,8 @@ def main(argv: list[str] | None = None) -> None:
     for n in [int(x) for x in args.envs.split(",") if x]:
         for h in [int(x) for x in args.horizons.split(",") if x]:
             for ls in [int(x) for x in args.linesearch_steps.split(",") if x]:
-                add(explore_row(n, h, linesearch_steps=ls))
+                for b in [int(x) for x in args.plan_batches.split(",") if x]:
+                    add(explore_row(n, h, linesearch_steps=ls, plan_batch=b))
     print(f"wrote {args.out}")
 
 

@@ -66,6 +66,10 @@ class DDPGConfig:
     objective: Literal["q", "final_q"] = "q"
     lbfgs_iterations: int = 20
     lbfgs_linesearch_steps: int = 8  # evaluations per line search at most (benchmarks/NOTES.md ddpg_throughput)
+    # envs planned together (one vmap); 0: all of them. Under vmap the line search's loops run
+    # to the slowest env's end, and on a CPU planning one env at a time is faster
+    # (benchmarks/NOTES.md ddpg_throughput)
+    plan_batch: int = 0
 
     @property
     def uses_dynamics(self) -> bool:
@@ -87,6 +91,7 @@ class DDPGConfig:
                      "lbfgs_linesearch_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("grad_steps", "warmup_steps", "noise_sigma", "ou_theta", "max_grad_norm", "dynamics_substate"):
+        for name in ("grad_steps", "warmup_steps", "noise_sigma", "ou_theta", "max_grad_norm", "dynamics_substate",
+                     "plan_batch"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

@@ -115,7 +115,7 @@ def make(config: DDPGConfig, obs_spec: Any, action_size: int) -> learner_lib.Lea
         return noise.initial(batch_shape, action_size)
 
     def planned(state, x):
-        """Alg. 1 for each env's state (vmapped): the first action of the optimised plan."""
+        """Alg. 1 for each env's state (in vmapped chunks of ``plan_batch``): the first action of the optimised plan."""
 
         def one(z):
             first, _ = trajopt.explore(lambda s: mu(state.actor, s), lambda s, a: q(state.critic, s, a, state.dynamics),
@@ -124,7 +124,9 @@ def make(config: DDPGConfig, obs_spec: Any, action_size: int) -> learner_lib.Lea
                                        linesearch_steps=config.lbfgs_linesearch_steps)
             return first
 
-        return jax.vmap(one)(x.reshape(-1, obs_size)).reshape(x.shape[:-1] + (action_size,))
+        flat = x.reshape(-1, obs_size)
+        batch = config.plan_batch or flat.shape[0]  # lax.map of vmapped chunks: 0 = one vmap over all envs
+        return jax.lax.map(one, flat, batch_size=min(batch, flat.shape[0])).reshape(x.shape[:-1] + (action_size,))
 
     def act(state, obs, carry, key, deterministic=False):
         x = features(state.normalizer, obs)
