@@ -183,7 +183,9 @@ def test_a_full_disk_is_one_line_and_loses_nothing(tmp_path, finished_run):
     try:
         out = _copy_run(finished_run, disk / "run")
         filler = disk / "filler"
-        with open(filler, "wb") as f:  # fill the disk to the last byte
+        # unbuffered: a buffered file would hold the bytes the last write could not place
+        # and raise ENOSPC again when it is closed
+        with open(filler, "wb", buffering=0) as f:  # fill the disk to the last byte
             try:
                 while True:
                     f.write(b"\0" * 65536)
