@@ -24,7 +24,6 @@ import argparse
 import functools
 import os
 import sys
-import time
 from typing import Any
 
 import jax
@@ -32,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from benchmarks.exploration_throughput import _time as _median_time
 from benchmarks.jaco_throughput import source_commit
 from benchmarks.train_throughput import _write, device_name, versions
 from mjxrl import nets, program
@@ -42,15 +42,9 @@ from mjxrl.algos.latent import models, trajopt
 ACTION_SIZE = 6
 
 
-def _time(fn, *args, repeats: int = 5) -> float:
-    """Median wall time of ``fn(*args)`` (compiled and warmed up first)."""
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
+def _time(fn, *args) -> float:
+    """Median wall time of ``fn(*args)`` over 5 calls after a warm-up."""
+    return _median_time(fn, *args, repeats=5)
 
 
 def _samples(obs_size: int, grad_steps: int, batch: int) -> dict[str, Any]:
