@@ -3,7 +3,7 @@
 # dm_control suite XMLs (.whl_extra; the 56 MB dm_control wheel does not fit the 64 MiB carry).
 set -euo pipefail
 ../shared/device/fetch-wheels mujoco mujoco-core mujoco-studio glfw pyopengl mujoco-mjx brax jaxopt ml-collections \
-  tensorboardx trimesh playground mediapy==1.2.7 lxml  # mediapy is not in the venv: pinned (playground does not import it)
+  tensorboardx trimesh playground==0.2.0 mediapy==1.2.7 lxml  # not in the base venv, so pinned: playground as the bench extra, mediapy (playground does not import it)
 src=$(python3 -c "import importlib.util as u; print(list(u.find_spec('dm_control').submodule_search_locations)[0])")
 rm -f .whl/mjxrl-*.whl; rm -rf .whl_extra && mkdir -p .whl_extra/dm_control/suite && touch .whl_extra/dm_control/__init__.py
 cp "$src"/suite/*.xml .whl_extra/dm_control/suite/ && cp -r "$src"/suite/common .whl_extra/dm_control/suite/
