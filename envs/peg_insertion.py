@@ -337,6 +337,12 @@ class PegInsertion(core.Env):
         link_mat = site_mat @ self._site_to_chain
         return qpos.at[self._chain_qpos0 : self._chain_qpos0 + 4].set(_mat2quat(link_mat.T))
 
+    @property
+    def start_qpos(self) -> np.ndarray:
+        """The noise-free start (the arm's start pose, the peg hanging at rest): caches of
+        expert data are keyed by it (:func:`mjxrl.experts.version`)."""
+        return np.asarray(self.hanging_qpos(self.start_arm))
+
     def sample_start(self, key: jax.Array) -> PegStart:
         """A fresh start: the arm's Gaussian noise around the start pose, the peg at rest."""
         noise = jnp.asarray(self.config.start_noise, jnp.float32) * jax.random.normal(key, (6,))

@@ -26,6 +26,7 @@ import numpy as np
 from flax import struct
 
 from mjxrl import checkpoint, core, program as program_lib, registry, run_config, run_folder, sharding, wrappers
+from mjxrl.algos.latent import models as latent_models
 from mjxrl.run_config import ExperimentConfig, TrainConfig, make_config, parse_set  # noqa: F401 - the engine's API
 
 SEED_AXIS = sharding.SEED_AXIS
@@ -60,6 +61,8 @@ def build(config: ExperimentConfig) -> Setup:
     env = core.make(tc.env_id, **config.env)
     if tc.action_repeat > 1:
         env = wrappers.ActionRepeat(env, tc.action_repeat)
+    if tc.encoder:  # once per agent step, outside the repeat
+        env = wrappers.Embed(env, latent_models.stack_embedder(tc.encoder))
     if tc.sim_to_real.enabled:  # outermost: rates count and actions drop per agent step
         env = wrappers.SimToReal(env, tc.sim_to_real)
     # Native physics is one host callback over the whole batch, which XLA runs on the

@@ -136,18 +136,24 @@ def _warmup_actor(learner: learner_lib.Learner) -> learner_lib.Learner:
 
 
 def replay(vec: wrappers.VecEnv, learner: learner_lib.Learner, unroll_length: int, capacity: int, batch_size: int,
-           num_batches: int, warmup_steps: int) -> Source:
+           num_batches: int, warmup_steps: int, prefill: dict[str, Any] | None = None) -> Source:
     """Experience replay: each collect unrolls every env ``unroll_length`` steps with the
     learner's policy (uniform random actions until ``warmup_steps`` transitions are stored),
     adds the transitions to a ring buffer of ``capacity`` (in the source state: checkpoints
     hold it, so a resumed run replays the same data), and draws ``num_batches`` minibatches
-    of ``batch_size`` uniformly from it (a :class:`ReplayBatch`). The buffer has no env axis:
+    of ``batch_size`` uniformly from it (a :class:`ReplayBatch`). ``prefill``: transitions
+    (leaves ``[N, ...]``, the items of :func:`transitions`, e.g. demonstrations) stored
+    before the first collect; they count towards the warm-up. The buffer has no env axis:
     the source state is replicated on several devices."""
     if learner.act is None:
         raise ValueError("a replay source needs a learner that acts")
     if capacity < vec.num_envs * unroll_length:
         raise ValueError(f"a replay buffer of {capacity} cannot hold one collect of {vec.num_envs * unroll_length} "
                          "transitions; raise the buffer size")
+    if prefill is not None:
+        n = jax.tree.leaves(prefill)[0].shape[0]
+        if n > capacity:
+            raise ValueError(f"{n} prefill transitions do not fit a replay buffer of {capacity}; raise the buffer size")
     explorer = _warmup_actor(learner)
 
     def init(key):
@@ -155,7 +161,10 @@ def replay(vec: wrappers.VecEnv, learner: learner_lib.Learner, unroll_length: in
         obs = jax.tree.map(lambda x: jnp.zeros(x.shape[1:], x.dtype), env_state.obs)
         one = {"obs": obs, "action": jnp.zeros(vec.action_size), "reward": jnp.zeros(()), "discount": jnp.zeros(()),
                "next_obs": obs}
-        return env_state, learner.initial_carry((vec.num_envs,)), buffers.replay_buffer(capacity, one)
+        buffer = buffers.replay_buffer(capacity, one)
+        if prefill is not None:
+            buffer = buffers.add(buffer, jax.tree.map(jnp.asarray, prefill))
+        return env_state, learner.initial_carry((vec.num_envs,)), buffer
 
     def collect(source_state, learner_state, key, axis_names=()):
         env_state, carry, buffer = source_state

@@ -35,6 +35,10 @@ class TrainConfig:
     impl: str = "auto"
     threads: int = 0
     devices: int = 0  # devices the env batch is sharded over (all hosts'); 0 = every device (1 for native physics)
+    # a file of mjxrl.algos.latent.models.save_encoder: the frozen encoder embeds the env's
+    # ``pixels`` frame stack into ``obs["latent"]`` and the frames leave the observation
+    # (wrappers.Embed); empty: observations as the env makes them
+    encoder: str = ""
 
     def validate(self) -> None:
         """Raise ``ValueError`` on values that cannot work."""

@@ -134,6 +134,44 @@ def test_trajopt_exploration_acts_within_bounds_and_off_the_actor():
     assert np.any(np.abs(np.asarray(planned) - np.asarray(greedy)) > 1e-4)
 
 
+def test_the_r_plus_q_objective_learns_a_reward_model_and_plans_with_it():
+    cfg, env, learner = _learner(exploration="trajopt", objective="r+q", horizon=3, lbfgs_iterations=5, grad_steps=4)
+    state = learner.init(jax.random.PRNGKey(0))
+    assert state.reward_model is not None and _learner(exploration="trajopt")[2].init(jax.random.PRNGKey(0)).reward_model is None
+    batch = _batch(env, ready=True, grad_steps=4)
+    x_next = batch.samples["next_obs"]["state"]
+    batch = batch.replace(samples={**batch.samples, "reward": jnp.tanh(x_next[..., 0] - x_next[..., 1])})  # r(s')
+    update = jax.jit(learner.update)
+    errors = []
+    for i in range(40):
+        state, metrics = update(state, batch, jax.random.PRNGKey(i))
+        errors.append(float(metrics["reward_error"]))
+    assert errors[-1] < 0.3 * errors[0], errors
+    act = jax.jit(lambda s, o, k: learner.act(s, o, learner.initial_carry((4,)), k))
+    planned, _, _ = act(state, {"state": x_next[0, :4]}, jax.random.PRNGKey(1))
+    assert planned.shape == (4, env.action_size) and np.all(np.abs(np.asarray(planned)) <= 1.0)
+
+
+def test_demonstrations_prefill_the_replay_buffer_with_the_envs_own_transitions(tmp_path):
+    """Two FetchReach expert demonstrations, replayed from their starts in the run's env,
+    fill the buffer before the first collect with exactly the recorded rewards."""
+    from mjxrl import demos as demos_lib
+
+    cfg = loops.make_config({"env_id": "FetchReach", "algo": "ddpg", "num_envs": 2, "total_steps": 100},
+                            {**SMALL, "demo_episodes": 2, "buffer_size": 500, "obs_key": "observation"})
+    setup = loops.build(cfg)
+    buffer = loops.init_state(setup, 0).source[2]
+    demos = ddpg.load_demos(cfg.learner, setup.env, "FetchReach")
+    assert len(demos) == 2 and demos.success.all()
+    n = demos.rewards.size  # FetchReach never terminates: every step of both episodes
+    assert int(buffer.size) == n
+    np.testing.assert_allclose(np.asarray(buffer.data["reward"][:n]), demos.rewards.reshape(-1), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(buffer.data["action"][:n]), demos.actions.reshape(n, -1), atol=1e-6)
+    path = demos_lib.save(demos, tmp_path / "two.npz")
+    with pytest.raises(ValueError, match="demo_episodes 3 needs that many successful demonstrations; .* has 2 of 2"):
+        ddpg.load_demos(ddpg.DDPGConfig(demo_episodes=3, demos_file=str(path)), setup.env, "FetchReach")
+
+
 def test_bad_config_names_the_fix():
     with pytest.raises(ValueError, match="ddpg.obs_key 'pixels' is not an observation of this env; it has: state"):
         _learner(obs_key="pixels")

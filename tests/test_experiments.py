@@ -12,7 +12,7 @@ import pytest
 # from the checkout, after the installed packages so that mjxrl stays the installed one
 sys.path.append(str(pathlib.Path(__file__).parent.parent))
 
-from experiments import common, rl_imitation  # noqa: E402
+from experiments import common, latent_ddpg, rl_imitation  # noqa: E402
 
 
 @pytest.mark.parametrize("budget", [rl_imitation.quick_budget(), rl_imitation.Budget()], ids=["quick", "paper"])
@@ -84,3 +84,45 @@ def test_curves_without_evaluations_say_so(tmp_path):
                                                "eval_success": "", "loss": 1.0}])
     with pytest.raises(ValueError, match="no 'eval_return' rows"):
         common.curves(tmp_path, 1, "eval_return")
+
+
+@pytest.mark.parametrize("budget", [latent_ddpg.quick_budget(), latent_ddpg.Budget()], ids=["quick", "paper"])
+def test_every_latent_ddpg_variant_is_a_valid_config(budget, tmp_path):
+    encoder = tmp_path / "enc.msgpack"  # not read: a config only names it
+    for exp in latent_ddpg.EXPERIMENTS:
+        for name, learner in latent_ddpg.variants_for(exp).items():
+            config = latent_ddpg.run_config(exp, learner, budget, None if exp == "state" else encoder)
+            d, t = config.learner, config.train
+            assert t.algo == "ddpg" and t.env_id == latent_ddpg.task_of(exp)
+            if exp == "state":
+                assert d.obs_key == "state" and t.encoder == "" and t.num_seeds == budget.seeds
+                continue
+            assert (d.obs_key, d.normalize_observations, d.noise_sigma, d.ou_theta) == ("latent", False, 0.5, 0.15)
+            # one env per seed, one episode per collect (the paper's gradient steps per episode)
+            assert t.encoder == str(encoder) and t.num_envs == 1 and d.unroll_length == (20 if exp == "table1" else 420)
+            if exp == "table1":
+                assert d.critic == "v" and d.demo_episodes == 5 and d.dynamics_substate == 0
+                assert t.total_steps == budget.table_episodes * 20 and t.num_seeds == budget.table_seeds
+            else:
+                assert d.dynamics_substate == 20 and t.total_steps == budget.episodes * 420
+                assert d.grad_steps == budget.grad_steps * (3 if exp == "fig6" else 1)
+    assert [v.get("horizon") for v in latent_ddpg.variants_for("fig7").values()] == list(latent_ddpg.HORIZONS)
+    assert [v["objective"] for v in latent_ddpg.variants_for("fig8").values()] == ["q", "r+q", "final_q"]
+    table = latent_ddpg.variants_for("table1")
+    assert table["OU"]["exploration"] == "ou" and [table[f"H={h}"]["horizon"] for h in (1, 3, 5, 15)] == [1, 3, 5, 15]
+    with pytest.raises(ValueError, match="unknown experiment 'fig9'; valid: state, fig5"):
+        latent_ddpg.variants_for("fig9")
+
+
+def test_best_window_is_the_best_run_of_consecutive_training_episodes(tmp_path):
+    # per iteration: (episodes ended, their mean success); seed 0's best 4 episodes: iterations 2-3
+    per_seed = {0: [(2, 0.0), (2, 0.5), (2, 1.0), (2, 1.0), (1, 0.0)], 1: [(3, 1 / 3), (1, 0.0), (4, 0.25), (0, "")]}
+    with (tmp_path / "metrics.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["seed", "iteration", "env_steps", "episodes", "final_success"])
+        w.writeheader()
+        for seed, rows in per_seed.items():
+            for i, (n, s) in enumerate(rows):
+                w.writerow({"seed": seed, "iteration": i + 1, "env_steps": 20 * (i + 1), "episodes": n,
+                            "final_success": s})
+    best = latent_ddpg.best_window(tmp_path, seeds=2, window=4)
+    np.testing.assert_allclose(best, [1.0, 0.25])  # seed 1: 1 of the first 4, then 1 of 5, then 1 of 4

@@ -8,7 +8,7 @@ import numpy as np
 import optax
 import pytest
 
-from mjxrl import nets, optim
+from mjxrl import loops, nets, optim
 from mjxrl.algos.latent import models, trajopt
 
 
@@ -162,3 +162,23 @@ def test_a_frozen_encoder_embeds_the_pixel_cheetah_for_a_learner():
     np.testing.assert_allclose(e1.obs["latent"][:40], e0.obs["latent"][20:], atol=1e-6)  # the stack's embedding shifts too
     with pytest.raises(ValueError, match="the env has no observation 'rgb'; it has: pixels, state"):
         wrappers.Embed(env, lambda x: x, in_key="rgb").reset(jax.random.PRNGKey(0))
+
+
+def test_saved_encoder_round_trips_and_embeds_a_run_through_train_encoder(tmp_path):
+    enc = models.Encoder(channels=(4, 4, 4))
+    params = enc.init(jax.random.PRNGKey(0), jnp.zeros((1, 64, 64, 3), jnp.uint8))
+    path = models.save_encoder(tmp_path / "enc.msgpack", enc, params)
+    loaded, restored = models.load_encoder(path)
+    assert loaded == enc
+    for x, y in zip(jax.tree.leaves(params), jax.tree.leaves(restored)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # a run with train.encoder sees the frozen encoder's latent of its frame stack, not the frames
+    setup = loops.build(loops.make_config({"env_id": "CheetahRunPixels", "algo": "ddpg", "num_envs": 2,
+                                           "encoder": str(path)}, {"obs_key": "latent"}))
+    obs = jax.eval_shape(setup.env.reset, jax.random.PRNGKey(0)).obs
+    assert "pixels" not in obs and obs["latent"].shape == (60,)
+    with pytest.raises(FileNotFoundError, match="no encoder file at .*train one with"):
+        models.load_encoder(tmp_path / "missing.msgpack")
+    (tmp_path / "bad.msgpack").write_bytes(b"\x81\xa1a\x01")
+    with pytest.raises(ValueError, match="is not an encoder file of save_encoder"):
+        models.load_encoder(tmp_path / "bad.msgpack")

@@ -23,8 +23,9 @@ class DDPGConfig:
     theta 0.15 (the experiment sets them); the default is Lillicrap et al.'s 0.2. ``"gaussian"``:
     independent N(0, sigma^2) per step. ``"trajopt"``: Luck et al.'s Alg. 1 (no noise): the
     actor's ``horizon``-step plan through the learned dynamics, improved by
-    ``lbfgs_iterations`` L-BFGS steps on ``objective`` (``"q"``: f_Q, ``"final_q"``), first
-    action executed (:mod:`mjxrl.algos.latent.trajopt`).
+    ``lbfgs_iterations`` L-BFGS steps on ``objective`` (``"q"``: f_Q; ``"r+q"``: f_r+Q, with a
+    reward model r(s) (MLP ``critic_hidden``) regressed on the stored rewards of the reached
+    states; ``"final_q"``), first action executed (:mod:`mjxrl.algos.latent.trajopt`).
 
     Critic: ``"q"`` (Eq. 7) or ``"v"``, a value function learned through the dynamics model
     (Eqs. 9-10: V(z') regressed on r(z') + gamma V'(Psi(z', pi'(z'))) at each stored
@@ -36,6 +37,13 @@ class DDPGConfig:
     model predicts it and the stack rotates (Eq. 4); 0 predicts the whole next observation.
     With a stacked latent, turn ``normalize_observations`` off (the rotation moves raw
     sub-states).
+
+    Demonstrations: ``demo_episodes`` > 0 puts that many successful demonstrations into the
+    replay buffer before the first collect (Luck et al.'s insertion runs start with 5 of
+    their 19 positive demonstrations), from ``demos_file`` (a file of ``mjxrl demos collect``)
+    or else the env's scripted expert (collected once and cached). Their actions are replayed
+    in the run's own env from each demonstration's start, so the stored observations are the
+    learner's (e.g. the latent of a frozen encoder), up to the episode's end.
     """
 
     actor_hidden: tuple[int, ...] = (400, 300)
@@ -63,18 +71,25 @@ class DDPGConfig:
     dynamics_learning_rate: float = 1e-3
     dynamics_substate: int = 0
     horizon: int = 10
-    objective: Literal["q", "final_q"] = "q"
+    objective: Literal["q", "r+q", "final_q"] = "q"
     lbfgs_iterations: int = 20
     lbfgs_linesearch_steps: int = 8  # evaluations per line search at most (benchmarks/NOTES.md ddpg_throughput)
     # envs planned together (one vmap); 0: all of them. Under vmap the line search's loops run
     # to the slowest env's end, and on a CPU planning one env at a time is faster
     # (benchmarks/NOTES.md ddpg_throughput)
     plan_batch: int = 0
+    demo_episodes: int = 0
+    demos_file: str = ""
 
     @property
     def uses_dynamics(self) -> bool:
         """Whether a dynamics model is learned (a V critic or trajectory optimisation needs one)."""
         return self.critic == "v" or self.exploration == "trajopt"
+
+    @property
+    def uses_reward_model(self) -> bool:
+        """Whether a reward model is learned (the f_r+Q planning objective needs one)."""
+        return self.exploration == "trajopt" and self.objective == "r+q"
 
     def validate(self) -> None:
         """Raise ``ValueError`` on a value that cannot work."""
@@ -82,6 +97,8 @@ class DDPGConfig:
             raise ValueError(f"unknown exploration {self.exploration!r}; valid: ou, gaussian, trajopt")
         if self.critic not in ("q", "v"):
             raise ValueError(f"unknown critic {self.critic!r}; valid: q, v")
+        if self.objective not in ("q", "r+q", "final_q"):
+            raise ValueError(f"unknown objective {self.objective!r}; valid: q, r+q, final_q")
         for name in ("actor_learning_rate", "critic_learning_rate", "ou_dt", "dynamics_learning_rate"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -92,6 +109,6 @@ class DDPGConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("grad_steps", "warmup_steps", "noise_sigma", "ou_theta", "max_grad_norm", "dynamics_substate",
-                     "plan_batch"):
+                     "plan_batch", "demo_episodes"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

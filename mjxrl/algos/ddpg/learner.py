@@ -13,6 +13,7 @@
   ``discount``, ``next_obs``), the iteration's fresh observations (they update the
   observation statistics) and ``ready`` (false during warm-up: nothing is trained). Each
   step: the dynamics model (when one is learned) regresses the next observation, the
+  reward model (with the f_r+Q objective) the reward of the reached state, the
   critic regresses Q(s, a) on r + gamma d Q'(s', mu'(s')) (or, ``critic="v"``, V(s') on
   r + gamma d V'(Psi(s', mu'(s'))), r being the reward of s'), the actor ascends Q(s, mu(s))
   (or V(Psi(s, mu(s)))),
@@ -53,6 +54,8 @@ class DDPGState:
     grad_steps: jax.Array
     dynamics: Any = None  # the dynamics model's parameters (None unless one is learned)
     dynamics_opt: Any = None
+    reward_model: Any = None  # r(s) for the f_r+Q objective (None unless it is the objective)
+    reward_opt: Any = None
 
 
 def optimizer(learning_rate: float, max_grad_norm: float) -> optax.GradientTransformation:
@@ -82,6 +85,8 @@ def make(config: DDPGConfig, obs_spec: Any, action_size: int) -> learner_lib.Lea
     actor_opt = optimizer(config.actor_learning_rate, config.max_grad_norm)
     critic_opt = optimizer(config.critic_learning_rate, config.max_grad_norm)
     dyn_opt = optimizer(config.dynamics_learning_rate, config.max_grad_norm)
+    reward_net = nets.MLP(config.critic_hidden, 1, config.activation)
+    reward_opt = optimizer(config.critic_learning_rate, config.max_grad_norm)
     value_critic = config.critic == "v"
 
     def features(normalizer, obs) -> jax.Array:
@@ -101,15 +106,17 @@ def make(config: DDPGConfig, obs_spec: Any, action_size: int) -> learner_lib.Lea
         return critic.apply(params, jnp.concatenate([x, a], axis=-1))[..., 0]
 
     def init(key):
-        k_actor, k_critic, k_dyn = jax.random.split(key, 3)
+        k_actor, k_critic, k_dyn, k_reward = jax.random.split(key, 4)
         pa = actor.init(k_actor, jnp.zeros((1, obs_size)))
         pc = critic.init(k_critic, jnp.zeros((1, obs_size if value_critic else obs_size + action_size)))
         pd = dyn.init(k_dyn, jnp.zeros((1, obs_size)), jnp.zeros((1, action_size))) if config.uses_dynamics else None
+        pr = reward_net.init(k_reward, jnp.zeros((1, obs_size))) if config.uses_reward_model else None
         return DDPGState(actor=pa, critic=pc, target_actor=pa, target_critic=pc, actor_opt=actor_opt.init(pa),
                          critic_opt=critic_opt.init(pc),
                          normalizer=running_statistics.init_state(jax.ShapeDtypeStruct((obs_size,), jnp.float32)),
                          grad_steps=jnp.zeros((), jnp.int32), dynamics=pd,
-                         dynamics_opt=dyn_opt.init(pd) if pd is not None else None)
+                         dynamics_opt=dyn_opt.init(pd) if pd is not None else None, reward_model=pr,
+                         reward_opt=reward_opt.init(pr) if pr is not None else None)
 
     def initial_carry(batch_shape):
         return noise.initial(batch_shape, action_size)
@@ -117,10 +124,12 @@ def make(config: DDPGConfig, obs_spec: Any, action_size: int) -> learner_lib.Lea
     def planned(state, x):
         """Alg. 1 for each env's state (in vmapped chunks of ``plan_batch``): the first action of the optimised plan."""
 
+        reward = (lambda s: reward_net.apply(state.reward_model, s)[..., 0]) if config.uses_reward_model else None
+
         def one(z):
             first, _ = trajopt.explore(lambda s: mu(state.actor, s), lambda s, a: q(state.critic, s, a, state.dynamics),
                                        lambda s, a: psi(state.dynamics, s, a), z, config.horizon, config.objective,
-                                       iterations=config.lbfgs_iterations,
+                                       reward=reward, iterations=config.lbfgs_iterations,
                                        linesearch_steps=config.lbfgs_linesearch_steps)
             return first
 
@@ -164,6 +173,11 @@ def make(config: DDPGConfig, obs_spec: Any, action_size: int) -> learner_lib.Lea
         x, a, x_next = data
         return models.dynamics_loss(dyn, pd, x, a, x_next[..., -sub:])
 
+    def reward_loss(pr, data):
+        x_next, r = data
+        err = reward_net.apply(pr, x_next)[..., 0] - r
+        return jnp.mean(err * err), {"reward_error": jnp.mean(err * err)}
+
     def grad_step(state, mb):
         x, x_next = features(state.normalizer, mb["obs"]), features(state.normalizer, mb["next_obs"])
         metrics = {}
@@ -172,6 +186,11 @@ def make(config: DDPGConfig, obs_spec: Any, action_size: int) -> learner_lib.Lea
                                          (x, mb["action"], x_next))
             state = state.replace(dynamics=pd, dynamics_opt=od)
             metrics["dynamics_error"] = m_dyn["dynamics_error"]
+        if config.uses_reward_model:
+            (pr, orw), m_rew = optim.step(reward_opt, reward_loss, state.reward_model, state.reward_opt,
+                                          (x_next, mb["reward"] * config.reward_scaling))
+            state = state.replace(reward_model=pr, reward_opt=orw)
+            metrics["reward_error"] = m_rew["reward_error"]
         (pc, oc), m_critic = optim.step(critic_opt, critic_loss, state.critic, state.critic_opt,
                                         (state.target_actor, state.target_critic, state.dynamics, x, mb["action"],
                                          mb["reward"], mb["discount"], x_next))

@@ -19,11 +19,15 @@ latent dynamics with the frame-stack rotation.
 
 from __future__ import annotations
 
-from typing import Sequence
+import pathlib
+from typing import Callable, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from flax import serialization
+
+from mjxrl import files
 
 LATENT_SIZE = 20
 
@@ -162,3 +166,35 @@ def train_autoencoder(episodes: jax.Array, key: jax.Array, steps: int = 2000, ba
 
     params, _, metrics = jax.jit(lambda p: optim.sampled(opt, loss, p, opt.init(p), sample, k_train, steps))(params)
     return encoder, params["encoder"], metrics
+
+
+def save_encoder(path: str | pathlib.Path, encoder: Encoder, params) -> pathlib.Path:
+    """Write a trained encoder (its sizes and parameters) to ``path`` (flax msgpack, atomically):
+    the file ``train.encoder`` names to embed a run's pixels."""
+    payload = {"latent_size": encoder.latent_size, "channels": list(encoder.channels),
+               "params": jax.device_get(params)}
+    return files.write_atomic(pathlib.Path(path), lambda f: f.write(serialization.msgpack_serialize(payload)),
+                              binary=True)
+
+
+def load_encoder(path: str | pathlib.Path) -> tuple[Encoder, dict]:
+    """``(encoder, params)`` from a file of :func:`save_encoder` (a clear error if it is not one)."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no encoder file at {path}; train one with mjxrl.algos.latent.models.train_autoencoder "
+                                "and save_encoder (experiments/latent_ddpg.py does both)")
+    try:
+        payload = serialization.msgpack_restore(path.read_bytes())
+        channels = payload["channels"]  # msgpack restores a list as {"0": ..., "1": ...}
+        channels = channels.values() if isinstance(channels, dict) else channels
+        encoder = Encoder(int(payload["latent_size"]), tuple(int(c) for c in channels))
+        return encoder, jax.tree.map(jnp.asarray, payload["params"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path} is not an encoder file of save_encoder ({exc})") from exc
+
+
+def stack_embedder(path: str | pathlib.Path) -> Callable[[jax.Array], jax.Array]:
+    """A pure function embedding a frame stack ``[H, W, 3k]`` with the frozen encoder of ``path``
+    (Eq. 3), for :class:`mjxrl.wrappers.Embed`."""
+    encoder, params = load_encoder(path)
+    return lambda stack: embed_stack(encoder, params, stack)
