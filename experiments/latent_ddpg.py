@@ -160,7 +160,7 @@ def encoder_data(task: str, episodes: int, seed: int = 0) -> np.ndarray:
         env = core.make(task)
         preset = demos_lib.preset(task)
         demos, _ = demos_lib.collect(env, task, episodes, seed=seed, verbose=False, expert_noise=preset.expert_noise,
-                                     keep_failures=preset.keep_failures)
+                                     keep_failures=preset.keep_failures, batch=episodes)  # every one kept: no spare renders
         return np.asarray(demos.obs["pixels"])
     env = core.make(task, protocol="paper")
     return random_frames(env, episodes, jax.random.PRNGKey(seed))

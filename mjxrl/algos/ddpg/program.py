@@ -3,6 +3,7 @@ optionally, by demonstrations stored before the first collect)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, Callable
 
@@ -23,10 +24,20 @@ def base_env(env: core.Env) -> core.Env:
     return env
 
 
+def frameless(env: core.Env, env_id: str) -> core.Env:
+    """The env under every wrapper, without rendering where its config has a ``pixels`` switch
+    (demonstrations are replayed from their starts and actions: their frames are not needed)."""
+    inner = base_env(env)
+    if not getattr(inner.config, "pixels", False):
+        return inner
+    fields = {f.name: getattr(inner.config, f.name) for f in dataclasses.fields(inner.config)}
+    return core.make(env_id, **{**fields, "pixels": False})
+
+
 def load_demos(config: DDPGConfig, env: core.Env, env_id: str) -> demos_lib.Demos:
     """``config.demo_episodes`` successful demonstrations: from ``config.demos_file``, else the
-    env's scripted expert (collected once and cached, as ``mjxrl demos collect``)."""
-    inner = base_env(env)
+    env's scripted expert (collected once, without frames, and cached, as ``mjxrl demos collect``)."""
+    inner = base_env(env) if config.demos_file else frameless(env, env_id)
     if config.demos_file:
         demos = demos_lib.load(config.demos_file, env=inner, env_id=env_id)
     else:

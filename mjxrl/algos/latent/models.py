@@ -154,17 +154,25 @@ def train_autoencoder(episodes: jax.Array, key: jax.Array, steps: int = 2000, ba
     params = {"encoder": encoder.init(k_enc, episodes[0, :1]), "decoder": decoder.init(k_dec, jnp.zeros((1, latent_size)))}
     opt = optax.adam(learning_rate)
 
-    def sample(k):
+    def loss(p, mb):
+        return autoencoder_loss(encoder, decoder, p, *mb, margin=margin)
+
+    # One jitted step per Python iteration rather than one lax.scan: on XLA:CPU the
+    # autoencoder's gradient step ran ~14x slower inside a scan body than as its own program
+    # (benchmarks/NOTES.md, ddpg_throughput); the frames are an argument, not a constant.
+    @jax.jit
+    def fit(p, o, data, k):
         k_ep, k_t, k_rep, k_rt = jax.random.split(k, 4)
         ep = jax.random.randint(k_ep, (batch_size,), 0, n)
         step = jax.random.randint(k_t, (batch_size,), 0, t - 1)
         rep, rstep = jax.random.randint(k_rep, (batch_size,), 0, n), jax.random.randint(k_rt, (batch_size,), 0, t)
-        return episodes[ep, step], episodes[ep, step + 1], episodes[rep, rstep]
+        return optim.step(opt, loss, p, o, (data[ep, step], data[ep, step + 1], data[rep, rstep]))
 
-    def loss(p, mb):
-        return autoencoder_loss(encoder, decoder, p, *mb, margin=margin)
-
-    params, _, metrics = jax.jit(lambda p: optim.sampled(opt, loss, p, opt.init(p), sample, k_train, steps))(params)
+    data, opt_state, history = jnp.asarray(episodes), opt.init(params), []
+    for k in jax.random.split(k_train, steps):
+        (params, opt_state), m = fit(params, opt_state, data, k)
+        history.append(m)
+    metrics = jax.tree.map(lambda *xs: jnp.stack(xs), *history)
     return encoder, params["encoder"], metrics
 
 
