@@ -83,19 +83,20 @@ class Budget:
     encoder_episodes: int = 50
     encoder_steps: int = 5000
     window: int = 50  # Table I's window of consecutive episodes
+    plan_batch: int = 0  # ddpg.plan_batch: one vmap over all envs (the GPU's way); the CPU plans one at a time
 
 
 def quick_budget() -> Budget:
     """CPU-sized: 3 seeds, short runs, fewer gradient steps."""
     return Budget(seeds=3, table_seeds=3, episodes=8, table_episodes=100, grad_steps=200, table_grad_steps=10,
                   state_steps=100_000, state_envs=8, state_updates_per_step=0.25, batch_size=128, eval_envs=2, encoder_episodes=12,
-                  encoder_steps=1500, window=20)
+                  encoder_steps=1500, window=20, plan_batch=1)
 
 
 # the paper's DDPG on latents: OU sigma 0.5, theta 0.15 (its Sec. IV-A); dynamics on the newest
 # 20-d latent of the stack, no observation normalisation (the stack rotates raw latents)
 PIXEL_LEARNER: dict[str, Any] = {"obs_key": "latent", "normalize_observations": False, "noise_sigma": 0.5,
-                                 "ou_theta": 0.15, "horizon": 10, "plan_batch": 1}
+                                 "ou_theta": 0.15, "horizon": 10}
 
 
 def variants_for(exp: str) -> dict[str, dict[str, Any]]:
@@ -215,8 +216,8 @@ def run_config(exp: str, learner: dict[str, Any], budget: Budget, encoder: pathl
     train = {"env_id": task, "algo": "ddpg", "num_envs": 1, "num_seeds": seeds, "total_steps": episodes * length,
              "encoder": str(encoder), "eval_every_chunks": every, "eval_at_start": True, "eval_envs": budget.eval_envs,
              "checkpoint_every_chunks": every, "iterations_per_chunk": 1, "devices": devices}
-    ddpg = {**PIXEL_LEARNER, **extra, "batch_size": budget.batch_size, "unroll_length": length, "grad_steps": grad_steps,
-            "buffer_size": episodes * length + 5 * length}
+    ddpg = {**PIXEL_LEARNER, **extra, "plan_batch": budget.plan_batch, "batch_size": budget.batch_size,
+            "unroll_length": length, "grad_steps": grad_steps, "buffer_size": episodes * length + 5 * length}
     if exp == "table1":
         ddpg["dynamics_substate"] = 0  # one frame's latent: the model predicts all of it
     else:
