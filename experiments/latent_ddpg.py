@@ -89,8 +89,8 @@ class Budget:
 def quick_budget() -> Budget:
     """CPU-sized: 3 seeds, short runs, fewer gradient steps."""
     return Budget(seeds=3, table_seeds=3, episodes=8, table_episodes=100, grad_steps=200, table_grad_steps=10,
-                  state_steps=100_000, state_envs=8, state_updates_per_step=0.25, batch_size=128, eval_envs=2, encoder_episodes=12,
-                  encoder_steps=1500, window=20, plan_batch=1)
+                  state_steps=100_000, state_envs=8, state_updates_per_step=0.25, batch_size=128, eval_envs=2,
+                  encoder_episodes=12, encoder_steps=1500, window=20, plan_batch=1)
 
 
 # the paper's DDPG on latents: OU sigma 0.5, theta 0.15 (its Sec. IV-A); dynamics on the newest
@@ -161,7 +161,7 @@ def encoder_data(task: str, episodes: int, seed: int = 0) -> np.ndarray:
         env = core.make(task)
         preset = demos_lib.preset(task)
         demos, _ = demos_lib.collect(env, task, episodes, seed=seed, verbose=False, expert_noise=preset.expert_noise,
-                                     keep_failures=preset.keep_failures, batch=episodes)  # every one kept: no spare renders
+                                     keep_failures=preset.keep_failures, batch=episodes)  # all kept: no spare frames
         return np.asarray(demos.obs["pixels"])
     env = core.make(task, protocol="paper")
     return random_frames(env, episodes, jax.random.PRNGKey(seed))
