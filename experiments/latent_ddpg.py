@@ -19,7 +19,9 @@ intervals, a printed table):
 * ``fig8``: the objectives f_Q, f_r+Q and final-Q (Q critic, H = 10).
 * ``table1``: PegInsertion from ``ee_cam`` pixels (one frame's 20-d latent), V critic, OU
   against H = 1, 3, 5, 15; 5 of the expert's successful demonstrations in the replay buffer
-  at the start; success over the best window of 50 consecutive training episodes of 500.
+  at the start; success over the best window of 50 consecutive training episodes. The budget is
+  500 x 20 agent steps per seed: at least the paper's 500 episodes, more where episodes end
+  early (an insertion, or the hand leaving the workspace).
 
 The encoder is trained once per task (reused by every variant, as the paper: the comparison is
 of exploration, not of embeddings) and saved next to the results (``encoder_<task>.msgpack``).
