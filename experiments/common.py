@@ -36,6 +36,28 @@ def ci95(curves: np.ndarray) -> np.ndarray:
     return 1.96 * curves.std(0, ddof=1) / np.sqrt(curves.shape[0]) if curves.shape[0] > 1 else np.zeros(curves.shape[1])
 
 
+def select_variants(variants: dict[str, Any], only: list[str] | None, exp: str) -> dict[str, Any]:
+    """``variants`` restricted to the names in ``only`` (all of them when empty); an unknown
+    name is refused with the valid ones."""
+    if not only:
+        return variants
+    unknown = [v for v in only if v not in variants]
+    if unknown:
+        raise ValueError(f"unknown variant(s) {unknown} of {exp}; valid: {', '.join(variants)}")
+    return {k: v for k, v in variants.items() if k in only}
+
+
+def add_run_arguments(p: Any, results: pathlib.Path) -> None:
+    """The CLI options every variant-running experiment shares (``argparse`` parser ``p``):
+    ``--variants``, ``--quick``, ``--out`` (default ``results``), ``--runs``, ``--resume``, ``--devices``."""
+    p.add_argument("--variants", default="", help="comma-separated subset of the experiment's variants")
+    p.add_argument("--quick", action="store_true", help="CPU-sized budget")
+    p.add_argument("--out", default=str(results), help=f"results folder (default {results.relative_to(results.parents[2])})")
+    p.add_argument("--runs", default=None, help="folder of the variants' run folders (default <out>/<exp>/runs)")
+    p.add_argument("--resume", action="store_true", help="continue killed variants from their checkpoints")
+    p.add_argument("--devices", type=int, default=0, help="devices the envs are sharded over (0: every device)")
+
+
 def slug(name: str) -> str:
     """A variant's name as a folder name."""
     return "".join(c if c.isalnum() or c in "-." else "_" for c in name).strip("_")

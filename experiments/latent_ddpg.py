@@ -265,12 +265,7 @@ def summarise(exp: str, run_dir: pathlib.Path, seeds: int, window: int) -> dict[
 def run_variants(exp: str, budget: Budget, out: pathlib.Path, runs: pathlib.Path, quick: bool = False,
                  resume: bool = False, devices: int = 0, only: list[str] | None = None) -> dict[str, Any]:
     """Train every variant of ``exp`` (one engine run each); the JSON is rewritten after each."""
-    variants = variants_for(exp)
-    if only:
-        unknown = [v for v in only if v not in variants]
-        if unknown:
-            raise ValueError(f"unknown variant(s) {unknown} of {exp}; valid: {', '.join(variants)}")
-        variants = {k: v for k, v in variants.items() if k in only}
+    variants = common.select_variants(variants_for(exp), only, exp)
     task = task_of(exp)
     encoder = None if exp == "state" else ensure_encoder(task, budget, out)
     seeds = budget.table_seeds if exp == "table1" else budget.seeds
@@ -332,15 +327,10 @@ def main(argv: list[str] | None = None) -> int:
     """CLI entry point."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("experiment", choices=EXPERIMENTS)
-    p.add_argument("--variants", default="", help="comma-separated subset of the experiment's variants")
     p.add_argument("--seeds", type=int, default=0, help="0: the budget's")
     p.add_argument("--episodes", type=int, default=0, help="training episodes per seed (0: the budget's)")
     p.add_argument("--state-steps", type=int, default=0, help="env steps per seed of the state run (0: the budget's)")
-    p.add_argument("--quick", action="store_true", help="CPU-sized budget")
-    p.add_argument("--out", default=str(RESULTS), help="results folder (default experiments/results/latent_ddpg)")
-    p.add_argument("--runs", default=None, help="folder of the variants' run folders (default <out>/<exp>/runs)")
-    p.add_argument("--resume", action="store_true", help="continue killed variants from their checkpoints")
-    p.add_argument("--devices", type=int, default=0, help="devices the envs are sharded over (0: every device)")
+    common.add_run_arguments(p, RESULTS)
     args = p.parse_args(argv)
     budget = quick_budget() if args.quick else Budget()
     changes: dict[str, Any] = {}

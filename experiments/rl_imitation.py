@@ -170,12 +170,7 @@ def run_variants(exp: str, task: str, budget: Budget, out: pathlib.Path, runs: p
                  only: list[str] | None = None) -> dict[str, Any]:
     """Train every variant of ``exp`` on ``task`` (one engine run each); the JSON is rewritten
     after each, so a killed experiment keeps the finished variants."""
-    variants = variants_for(exp, budget)
-    if only:
-        unknown = [v for v in only if v not in variants]
-        if unknown:
-            raise ValueError(f"unknown variant(s) {unknown} of {exp}; valid: {', '.join(variants)}")
-        variants = {k: v for k, v in variants.items() if k in only}
+    variants = common.select_variants(variants_for(exp, budget), only, exp)
     results: dict[str, Any] = {}
     header = {**common.meta(MODULE, exp, task, budget.seeds, quick),
               "obs": budget.obs, "budget": dataclasses.asdict(budget)}
@@ -211,16 +206,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("experiment", choices=EXPERIMENTS)
     p.add_argument("--tasks", default=None, help=f"comma-separated, from {', '.join(TASKS)} "
                                                  "(default: all for fig4, JacoStack for fig5a/fig5b)")
-    p.add_argument("--variants", default="", help="comma-separated subset of the experiment's variants")
     p.add_argument("--obs", choices=OBS, default=None, help="policy observations (default: pixels; quick: state)")
     p.add_argument("--seeds", type=int, default=0, help="0: the budget's (5, quick 3)")
     p.add_argument("--total-steps", type=int, default=0, help="env steps per seed (0: the budget's)")
     p.add_argument("--num-envs", type=int, default=0, help="envs per seed (0: the budget's)")
-    p.add_argument("--quick", action="store_true", help="CPU-sized budget")
-    p.add_argument("--out", default=str(RESULTS), help="results folder (default experiments/results/rl_imitation)")
-    p.add_argument("--runs", default=None, help="folder of the variants' run folders (default <out>/<exp>/runs)")
-    p.add_argument("--resume", action="store_true", help="continue killed variants from their checkpoints")
-    p.add_argument("--devices", type=int, default=0, help="devices the envs are sharded over (0: every device)")
+    common.add_run_arguments(p, RESULTS)
     args = p.parse_args(argv)
     tasks = [t for t in (args.tasks or ("JacoStack" if args.experiment != "fig4" else ",".join(TASKS))).split(",") if t]
     bad = [t for t in tasks if t not in TASKS]
