@@ -52,7 +52,8 @@ def add_run_arguments(p: Any, results: pathlib.Path) -> None:
     ``--variants``, ``--quick``, ``--out`` (default ``results``), ``--runs``, ``--resume``, ``--devices``."""
     p.add_argument("--variants", default="", help="comma-separated subset of the experiment's variants")
     p.add_argument("--quick", action="store_true", help="CPU-sized budget")
-    p.add_argument("--out", default=str(results), help=f"results folder (default {results.relative_to(results.parents[2])})")
+    shown = results.relative_to(results.parents[2])  # experiments/results/<name>
+    p.add_argument("--out", default=str(results), help=f"results folder (default {shown})")
     p.add_argument("--runs", default=None, help="folder of the variants' run folders (default <out>/<exp>/runs)")
     p.add_argument("--resume", action="store_true", help="continue killed variants from their checkpoints")
     p.add_argument("--devices", type=int, default=0, help="devices the envs are sharded over (0: every device)")
