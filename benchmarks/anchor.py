@@ -42,61 +42,21 @@ _NETWORK_KEYS = (
 # --------------------------------------------------------------------------
 # Compatibility shims
 # --------------------------------------------------------------------------
-# Brax's trainers all pmap with axis_name='i' (``_PMAP_AXIS_NAME``).
-_BRAX_PMAP_AXIS_NAME = "i"
-
-
-def _device_put_replicated(
-    x: Any, devices: Sequence[jax.Device], axis_name: str = _BRAX_PMAP_AXIS_NAME
-) -> Any:
-  """Replacement for the removed ``jax.device_put_replicated``.
-
-  Every leaf of ``x`` gets a new leading axis of size ``len(devices)``; slice
-  ``i`` lives on ``devices[i]``. The result is a global array sharded along
-  that axis (a ``NamedSharding`` over a 1-D mesh), which is what ``jax.pmap``
-  produces and consumes in this jax.
-
-  The mesh axis is named ``axis_name`` on purpose: this jax's ``pmap``
-  returns outputs sharded over a mesh named after its ``axis_name``, and a
-  pmapped function fed first with a differently named mesh and then with its
-  own outputs compiles twice. With Brax's ``'i'`` the first ``training_epoch``
-  call compiles once and later epochs hit the cache.
-  """
-  devices = list(devices)
-  if not devices:
-    raise ValueError("`devices` must be a non-empty sequence of devices.")
-  mesh = jax.sharding.Mesh(np.array(devices), (axis_name,))
-  sharding = jax.sharding.NamedSharding(
-      mesh, jax.sharding.PartitionSpec(axis_name)
-  )
-
-  def put(leaf: Any) -> jax.Array:
-    leaf = jnp.asarray(leaf)
-    shards = [jax.device_put(leaf[None], d) for d in devices]
-    return jax.make_array_from_single_device_arrays(
-        (len(devices),) + leaf.shape, sharding, shards
-    )
-
-  return jax.tree_util.tree_map(put, x)
-
-
 def patch_brax_for_new_jax() -> list[str]:
   """Makes Brax 0.14.2 training code run on this jax.
 
   Brax's PPO / SAC / APG trainers and ``brax.training.pmap`` call
   ``jax.device_put_replicated``, which newer jax releases removed. This adds a
-  compatible implementation (:func:`_device_put_replicated`) only when jax
+  compatible implementation (:func:`mjxrl.brax.patch_jax_for_brax_training`) only when jax
   lacks it. It is idempotent.
 
   Returns:
     The names of the patches that were applied by this call (empty if none
     were needed or they were already applied).
   """
-  applied = []
-  if not hasattr(jax, "device_put_replicated"):
-    jax.device_put_replicated = _device_put_replicated  # type: ignore[attr-defined]
-    applied.append("jax.device_put_replicated")
-  return applied
+  from mjxrl import brax as mjxrl_brax
+
+  return mjxrl_brax.patch_jax_for_brax_training()
 
 
 # --------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""The ``mjxrl`` command line: ``train``, ``eval``, ``list``, ``demos collect``."""
+"""The ``mjxrl`` command line: ``train``, ``eval``, ``list``, ``demos collect``, ``video``."""
 
 from __future__ import annotations
 
@@ -63,6 +63,9 @@ def _train_parser(sub) -> None:
         "exploration.agent.learning_rate=3e-4) or env.<field>",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--video-every", type=int, default=None, metavar="K",
+                   help="every K chunks write a clip of the policy to OUT/videos/iter_<iteration>.mp4 (one episode, "
+                   "160x120) and to TensorBoard (train.video_every_chunks; default 0: off)")
     p.add_argument(
         "--compile-cache",
         default=None,
@@ -107,6 +110,7 @@ def _cmd_train(args) -> int:
         "impl": args.impl,
         "threads": args.threads,
         "devices": args.devices,
+        "video_every_chunks": args.video_every,
     }
     flags = {k: v for k, v in flags.items() if v is not None}
     if args.algo is not None:
@@ -239,12 +243,106 @@ def _cmd_demos(args) -> int:
     return 0
 
 
+def _video_parser(sub) -> None:
+    p = sub.add_parser(
+        "video",
+        help="render a run's policy to MP4",
+        description="Roll out the deterministic policy of RUN_DIR's newest checkpoint for --episodes episodes and "
+        "write them to an MP4 (one frame per control step). Renderers: mujoco (MuJoCo's own OpenGL renderer, "
+        "headless through EGL), raycast (mjxrl's JAX ray caster, on the run's device, needs a model camera), auto "
+        "(mujoco where an OpenGL context can be made, else raycast).",
+    )
+    p.add_argument("run_dir", help="folder written by `mjxrl train`")
+    p.add_argument("--episodes", type=int, default=1, help="episodes, one after another in the video (default 1)")
+    p.add_argument("--camera", default=None, metavar="NAME",
+                   help="camera name or index (-1: MuJoCo's free camera); default: the env's pixel camera, else the "
+                   "model's first camera, else the free camera")
+    p.add_argument("--out", default=None, metavar="FILE.mp4", help="output (default: RUN_DIR/videos/latest.mp4)")
+    p.add_argument("--width", type=int, default=320, help="frame width, even (default 320)")
+    p.add_argument("--height", type=int, default=240, help="frame height, even (default 240)")
+    p.add_argument("--renderer", default="auto", choices=("auto", "mujoco", "raycast"),
+                   help="auto (default) | mujoco | raycast")
+    p.add_argument("--seed", type=int, default=0, help="draws the episodes' starts")
+    p.add_argument("--seed-index", type=int, default=0,
+                   help="which seed of a multi-seed run, 0-based (0: the run's first seed)")
+
+
+def _cmd_video(args) -> int:
+    from mjxrl import video
+
+    path, used, n = video.write_run_video(args.run_dir, out=args.out, episodes=args.episodes, camera=args.camera,
+                                          width=args.width, height=args.height, renderer=args.renderer,
+                                          seed=args.seed, seed_index=args.seed_index)
+    print(f"wrote {path}: {n} frames, {args.width}x{args.height}, renderer {used}")
+    return EXIT_OK
+
+
+def _env_summary(env_id: str) -> str:
+    # the first line of the env class's docstring: what the task is
+    from mjxrl import core
+
+    import re
+
+    factory, config_cls = core._REGISTRY[env_id]  # noqa: SLF001 - the registry's own package
+    module = sys.modules.get(getattr(factory, "__module__", ""), None)
+    for doc in (getattr(factory, "__doc__", None), getattr(module, "__doc__", None)):
+        first = (doc or "").strip().splitlines()
+        if first and "(module docstring)" not in first[0]:
+            return re.sub(r"^``[^`]+``:\s*", "", first[0])  # "``Name``: what" -> "what"
+    return config_cls.__name__
+
+
 def _cmd_list(args) -> int:
     import mjxrl
 
-    for env_id in mjxrl.registered_envs():
-        cfg = mjxrl.env_config(env_id)
-        print(f"{env_id:20s} {json.dumps(config_lib.to_dict(cfg))}")
+    if args.json:
+        for env_id in mjxrl.registered_envs():
+            print(f"{env_id:20s} {json.dumps(config_lib.to_dict(mjxrl.env_config(env_id)))}")
+        return 0
+    rows = [(env_id, str(mjxrl.env_config(env_id).episode_length or "by protocol"), _env_summary(env_id))
+            for env_id in mjxrl.registered_envs()]
+    _print_table(("env", "episode steps", "task"), rows)
+    print("\ndetails of one env: mjxrl info ENV_ID; every default as JSON: mjxrl list --json")
+    return 0
+
+
+def _print_table(header: tuple[str, ...], rows: list[tuple[str, ...]]) -> None:
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    line = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip()  # noqa: E731
+    print(line(header))
+    print("  ".join("-" * w for w in widths))
+    for r in rows:
+        print(line(r))
+
+
+def _backends() -> list[str]:
+    import importlib.util
+
+    import jax
+
+    out = ["native (MuJoCo's C engine, CPU)"] if jax.default_backend() == "cpu" else []
+    out.append("jax (MJX-JAX)")
+    if importlib.util.find_spec("warp") is not None:
+        out.append("warp (MJX-Warp)")
+    return out
+
+
+def _cmd_info(args) -> int:
+    import jax
+
+    import mjxrl
+
+    cfg = mjxrl.env_config(args.env_id)
+    env = mjxrl.make(args.env_id)
+    obs = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs
+    print(f"{args.env_id}: {_env_summary(args.env_id)}")
+    print("  observations: " + ", ".join(f"{k} {v.dtype}{list(v.shape)}" for k, v in obs.items()))
+    print(f"  actions: float32[{env.action_size}] in [-1, 1]")
+    print(f"  episode: {env.episode_length} control steps of {env.dt:g} s ({env.episode_length * env.dt:g} s)")
+    print(f"  physics: impl auto -> {env.physics.impl} here; backends available: {', '.join(_backends())}")
+    print(f"  config ({type(cfg).__name__}; change with --set env.<field>=VALUE):")
+    for k, v in config_lib.to_dict(cfg).items():
+        print(f"    {k} = {json.dumps(v)}")
     return 0
 
 
@@ -292,13 +390,20 @@ def main(argv: list[str] | None = None) -> int:
     pe.add_argument("run_dir", help="folder written by `mjxrl train`")
     pe.add_argument("--episodes", type=int, default=16, help="episodes (parallel envs) per seed")
     pe.add_argument("--seed", type=int, default=0, help="evaluation seed")
-    sub.add_parser("list", help="list registered envs", description="List the registered envs and their defaults.")
+    pl = sub.add_parser("list", help="list registered envs", description="List the registered envs as a table.")
+    pl.add_argument("--json", action="store_true", help="one line per env with every default config field as JSON")
+    pi = sub.add_parser("info", help="describe one env",
+                        description="Observation keys, shapes and dtypes, action size and bounds, episode length, "
+                        "control timestep, physics backends and every default config field of ENV_ID.")
+    pi.add_argument("env_id", help="registered env id (see `mjxrl list`)")
     _demos_parser(sub)
+    _video_parser(sub)
     args = parser.parse_args(argv)
     try:
         if args.command in ("train", "eval"):
             init_distributed()
-        return {"train": _cmd_train, "eval": _cmd_eval, "list": _cmd_list, "demos": _cmd_demos}[args.command](args)
+        return {"train": _cmd_train, "eval": _cmd_eval, "list": _cmd_list, "info": _cmd_info, "demos": _cmd_demos,
+                "video": _cmd_video}[args.command](args)
     except (ValueError, FileNotFoundError) as exc:  # what was asked for is wrong or missing
         print(f"mjxrl: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

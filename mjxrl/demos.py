@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxrl import core, experts, files, rollout
+from mjxrl import core, experts, files, progress, rollout
 
 FORMAT_VERSION = 1
 # initial goal distance below which an episode is trivial (achieved goal: gripper for
@@ -198,6 +198,7 @@ def collect(
     parts, total, n_success, n_trivial, kept = [], 0, 0, 0, 0
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
+    bar = progress.Progress(episodes, f"{env_id} demos", "episodes", enabled=verbose)
     for _ in range(max_rounds):
         if kept >= episodes:
             break
@@ -213,9 +214,9 @@ def collect(
         n_trivial += int(is_trivial.sum())
         kept += int(keep.sum())
         parts.append(Demos(env_id, flatten_start(start.task.start), obs, acts, rews, success, metrics, phys).select(keep))
-        if verbose:
-            print(f"  {total:,} episodes run, {kept:,} kept, expert success {n_success / total:.3f} "
-                  f"({time.perf_counter() - t0:.0f} s)", flush=True)
+        status = f"{total:,} episodes run, {kept:,} kept, expert success {n_success / total:.3f}"
+        bar.update(min(kept, episodes), f"  {status} ({time.perf_counter() - t0:.0f} s)", status)
+    bar.close()
     if kept < episodes:
         raise RuntimeError(f"only {kept} of {episodes} episodes kept after {total} runs; the expert fails too often")
     demos = concatenate(parts).select(np.arange(episodes))

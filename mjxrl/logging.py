@@ -80,10 +80,41 @@ class RunLogger:
                     if k.startswith("eval_") and isinstance(v, float) and not math.isnan(v):
                         self._tb.add_scalar(f"seed{r['seed']}/{k}", v, int(r["env_steps"]))
 
+    def log_video(self, tag: str, frames: Any, step: int, fps: float) -> None:
+        """Add a clip (uint8 [T, H, W, 3]) to TensorBoard at ``step`` as an animated GIF image summary.
+
+        TensorBoard's image dashboard plays animated GIFs. tensorboardX's own ``add_video``
+        encodes them with moviepy, which mjxrl does not depend on, so the GIF is encoded here
+        with imageio and written as the same image summary.
+        """
+        if self._tb is None:
+            return
+        import imageio.v3 as iio
+        import numpy as np
+        from tensorboardX.proto.summary_pb2 import Summary
+
+        clip, duration_ms = _gif_frames(np.asarray(frames), fps)
+        gif = iio.imwrite("<bytes>", clip, extension=".gif", duration=duration_ms, loop=0)
+        _, h, w, c = clip.shape
+        image = Summary.Image(height=h, width=w, colorspace=c, encoded_image_string=gif)
+        self._tb._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
+        self._tb.flush()
+
     def close(self) -> None:
         """Flush and close the TensorBoard writer."""
         if self._tb is not None:
             self._tb.close()
+
+
+GIF_MAX_FPS = 25.0
+
+
+def _gif_frames(frames, fps: float, max_fps: float = GIF_MAX_FPS):
+    """``(frames subsampled, each frame's duration in ms)`` for a GIF that plays at ``fps``, at
+    most ``max_fps`` frames a second: GIF delays are whole centiseconds, browsers play delays
+    of 10 ms or less at 100 ms, and fewer frames keep the event file small."""
+    stride = max(1, math.ceil(fps / max_fps))
+    return frames[::stride], 1000.0 * stride / fps
 
 
 def plot_curve(csv_path: pathlib.Path, png_path: pathlib.Path, title: str = "") -> None:

@@ -25,7 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from mjxrl import checkpoint, core, program as program_lib, registry, run_config, run_folder, sharding, wrappers
+from mjxrl import checkpoint, core, program as program_lib, progress as progress_lib, registry, run_config, run_folder
+from mjxrl import sharding, wrappers
 from mjxrl.algos.latent import models as latent_models
 from mjxrl.run_config import ExperimentConfig, TrainConfig, make_config, parse_set  # noqa: F401 - the engine's API
 
@@ -285,6 +286,7 @@ def _train(setup: Setup, out: pathlib.Path | None, resume: bool, verbose: bool,
     k = setup.iterations_per_chunk
     iteration = start_iter
     chunks_done = 0
+    videos = tc.video_every_chunks if out is not None else 0  # clips need a run folder
     t_loop = None
     if verbose:
         planned = setup.total_iterations * setup.steps_per_iteration
@@ -298,6 +300,10 @@ def _train(setup: Setup, out: pathlib.Path | None, resume: bool, verbose: bool,
             file=sys.stderr,
             flush=True,
         )
+    progress = progress_lib.Progress(setup.total_iterations * setup.steps_per_iteration, tc.env_id, "steps",
+                                     enabled=verbose)
+    if progress.is_bar:  # the first chunk compiles before it runs
+        progress.update(iteration * setup.steps_per_iteration, "", "compiling")
     if tc.eval_at_start and iteration == 0 and setup.program.evaluate is not None:
         rows = [{"seed": tc.seed + s, "iteration": 0, "env_steps": 0, "wall_s": time.time() - t_start}
                 for s in range(tc.num_seeds)]
@@ -306,7 +312,7 @@ def _train(setup: Setup, out: pathlib.Path | None, resume: bool, verbose: bool,
         if logger is not None:
             logger.log(rows)
         if verbose:
-            _progress(rows, 0, setup, float("nan"), None, 0)
+            _progress(progress, rows, 0, setup, float("nan"), None, 0)
     with run_folder.deferred_interrupts() as interrupted:
         while iteration < setup.total_iterations:
             t0 = time.time()
@@ -332,14 +338,21 @@ def _train(setup: Setup, out: pathlib.Path | None, resume: bool, verbose: bool,
                 logger.log(rows)
                 if due or stop:
                     checkpoint.save(out / "checkpoints", iteration, state, meta)
+                if videos and chunks_done % videos == 0 and not stop:
+                    from mjxrl import video
+
+                    if not video.log_training_video(setup, state, out, iteration, env_steps, logger):
+                        videos = 0  # it warned once; later clips would most likely fail the same way
             if verbose:
-                _progress(rows, iteration, setup, sps, t_loop, steady_from)
+                _progress(progress, rows, iteration, setup, sps, t_loop, steady_from)
             if stop:
+                progress.close()
                 if logger is not None:
                     logger.close()
                 raise run_folder.Interrupted(stop, f"interrupted after iteration {iteration}")
             if stop_after_chunks is not None and chunks_done >= stop_after_chunks:
                 break
+    progress.close()
     if tc.eval_at_end and history and setup.program.evaluate is not None and not _has_eval(history[-1]):
         last = history[-tc.num_seeds :]
         _attach_eval(setup, state, last)
@@ -383,7 +396,8 @@ def _attach_eval(setup: Setup, state: TrainState, rows: list[dict[str, Any]]) ->
             row[f"eval_{name}_std"] = float(v.std())
 
 
-def _progress(rows, iteration, setup: Setup, sps, t_loop, steady_from) -> None:
+def _progress(progress: progress_lib.Progress, rows, iteration, setup: Setup, sps, t_loop, steady_from) -> None:
+    """One chunk's progress: the bar's status (return, evaluation, NaN resets), or the whole line."""
     total = setup.total_iterations
     rets = [r["episode_return"] for r in rows if not math.isnan(r.get("episode_return", math.nan))]
     ret = f"{np.mean(rets):8.2f}" if rets else "       -"
@@ -396,12 +410,10 @@ def _progress(rows, iteration, setup: Setup, sps, t_loop, steady_from) -> None:
     evals = "".join(f" | {k} {np.mean([r[k] for r in rows]):.3f}" for k in _eval_keys(rows[0]))
     rate = f"{sps:>9,.0f} steps/s" if not math.isnan(sps) else "        - steps/s"
     nan = int(sum(r.get("nan_resets", 0) for r in rows))
-    print(
-        f"[{100 * min(iteration, total) / total:5.1f}%] steps {iteration * setup.steps_per_iteration:>11,} | "
-        f"{rate} | return {ret}{evals} | nan resets {nan} | ETA {eta}",
-        file=sys.stderr,
-        flush=True,
-    )
+    line = (f"[{100 * min(iteration, total) / total:5.1f}%] steps {iteration * setup.steps_per_iteration:>11,} | "
+            f"{rate} | return {ret}{evals} | nan resets {nan} | ETA {eta}")
+    progress.update(iteration * setup.steps_per_iteration, line,
+                    f"{rate.strip()} | return {ret.strip()}{evals} | nan resets {nan} | ETA {eta}")
 
 
 def _restore_for_resume(setup: Setup, out: pathlib.Path, like: TrainState,

@@ -358,7 +358,11 @@ def step(
 
 
 def is_finite(data) -> jax.Array:
-    """True where the integration state holds no NaN/inf."""
+    """True where the integration state holds no NaN/inf (``qpos``/``qvel``; every float leaf of a
+    state from physics mjxrl does not run, e.g. a Brax env's, :mod:`mjxrl.brax`)."""
+    if not hasattr(data, "qpos"):
+        leaves = [x for x in jax.tree.leaves(data) if jnp.issubdtype(jnp.result_type(x), jnp.floating)]
+        return jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.asarray(True)
     return jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
 
 

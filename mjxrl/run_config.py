@@ -32,6 +32,8 @@ class TrainConfig:
     eval_every_chunks: int = 0
     eval_at_start: bool = False
     eval_at_end: bool = True
+    # > 0: every this many chunks a clip of the policy goes to videos/iter_<iteration>.mp4 and TensorBoard
+    video_every_chunks: int = 0
     impl: str = "auto"
     threads: int = 0
     devices: int = 0  # devices the env batch is sharded over (all hosts'); 0 = every device (1 for native physics)
@@ -46,7 +48,8 @@ class TrainConfig:
         for name in ("num_envs", "total_steps", "num_seeds", "action_repeat", "checkpoint_every_chunks", "eval_envs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("iterations_per_chunk", "eval_every_chunks", "threads", "devices", "reset_pool"):
+        for name in ("iterations_per_chunk", "eval_every_chunks", "threads", "devices", "reset_pool",
+                     "video_every_chunks"):
             if getattr(self, name) < 0:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
 

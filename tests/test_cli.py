@@ -119,3 +119,45 @@ def test_out_that_is_a_file_and_resume_with_another_out_are_refused(tmp_path, ca
     assert f"--out {target} is a file, not a folder" in capsys.readouterr().err
     assert cli.main(["train", "--resume", str(tmp_path / "a"), "--out", str(tmp_path / "b")]) == 2
     assert "drop --out" in capsys.readouterr().err
+
+
+def test_info_describes_one_env(capsys):
+    assert cli.main(["info", "PointMassEasy"]) == 0
+    out = capsys.readouterr().out
+    for part in ("observations: state float32[4]", "actions: float32[2] in [-1, 1]",
+                 "episode: 1000 control steps of 0.02 s (20 s)", "impl auto -> native here", "solver_iterations = 100"):
+        assert part in out, (part, out)
+    assert cli.main(["info", "NoSuchEnv"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown env 'NoSuchEnv'; valid: " in err and "PointMassEasy" in err
+    assert cli.main(["list"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].split() == ["env", "episode", "steps", "task"]
+    assert any(line.startswith("CheetahRunPixels") and "by protocol" in line for line in table)
+
+
+def test_progress_is_lines_off_a_terminal_and_a_bar_on_request(monkeypatch):
+    import io
+
+    from mjxrl import progress
+
+    stream = io.StringIO()
+    p = progress.Progress(100, "job", stream=stream)
+    p.update(50, "half way", "ignored off a terminal")
+    p.close()
+    assert stream.getvalue() == "half way\n" and not p.is_bar
+    monkeypatch.setenv("MJXRL_PROGRESS", "bar")
+    stream = io.StringIO()
+    with progress.Progress(100, "job", stream=stream) as p:
+        assert p.is_bar
+        p.update(50, "half way", "return 1.5 | ETA 0m10s")
+        p.write("a message")
+    text = stream.getvalue()
+    assert "job:  50%" in text and "return 1.5 | ETA 0m10s" in text and "a message" in text
+    assert "half way" not in text
+    quiet = io.StringIO()
+    progress.Progress(100, "job", stream=quiet, enabled=False).update(50, "x", "y")
+    assert quiet.getvalue() == ""
+    monkeypatch.setenv("MJXRL_PROGRESS", "fancy")
+    with pytest.raises(ValueError, match="MJXRL_PROGRESS='fancy' is not a progress mode; valid: auto, bar, lines"):
+        progress.Progress(1, "job", stream=io.StringIO())
