@@ -24,6 +24,10 @@ String (``string``):
   * ``"chain"``: ``chain_links`` capsules joined by ball joints hanging from the anchor,
     the peg on a ball joint at the end (bends and twists; each link 5 g, armature and
     damping small enough to swing freely and large enough to stay stable at 2 ms).
+  MJX-JAX follows native MuJoCo's peg tip within 0.005 mm (tendon) and 0.010 mm (chain)
+  over 500 physics steps of a swinging peg (``tests/test_peg_insertion.py``). On a CPU the
+  chain needs XLA's fusion emitters off (:data:`mjxrl.physics.CPU_XLA_FLAG`; the ``mjxrl``
+  command sets it): with them its MJX forward pass takes seconds instead of milliseconds.
   The peg's free motion is damped (air drag, the knot's friction): a swing decays within about a second.
 
 Scene: the tube's opening (``TUBE_HALF`` = 20 mm half width, ``TUBE_HEIGHT`` = 80 mm tall)

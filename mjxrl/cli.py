@@ -377,6 +377,9 @@ def init_distributed() -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mjxrl`` command."""
+    from mjxrl import physics
+
+    physics.use_cpu_xla_flags()  # before JAX starts its backends (physics.CPU_XLA_FLAG says why)
     parser = argparse.ArgumentParser(
         prog="mjxrl",
         description="Accelerator-native robot learning on MuJoCo MJX.",

@@ -97,6 +97,42 @@ def resolve_impl(impl: str, device: str | None = None) -> str:
     return impl
 
 
+# XLA:CPU's fusion emitters (the default since jax 0.5) compile some MJX-JAX graphs into code
+# that runs orders of magnitude slow: the forward pass of PegInsertion's chain string took
+# 17 s instead of 6 ms (its kinematics alone 18.5 s), and MJX compiles ~10 % faster without
+# them (benchmarks/NOTES.md, physics entry "XLA:CPU fusion emitters"). CPU only; no effect on GPUs.
+CPU_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def use_cpu_xla_flags() -> bool:
+    """Add :data:`CPU_XLA_FLAG` to ``XLA_FLAGS`` unless the option is already set there (either
+    way). XLA reads the variable when JAX starts its backends, so call this first thing in a
+    process (the ``mjxrl`` command and the experiments do). Returns whether the flag is in effect."""
+    import os
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {CPU_XLA_FLAG}".strip()
+    return CPU_XLA_FLAG in os.environ["XLA_FLAGS"]
+
+
+_WARNED_CPU_FLAGS = False
+
+
+def _warn_cpu_fusion_emitters() -> None:
+    import os
+    import warnings
+
+    global _WARNED_CPU_FLAGS
+    if _WARNED_CPU_FLAGS or jax.default_backend() != "cpu" or CPU_XLA_FLAG in os.environ.get("XLA_FLAGS", ""):
+        return
+    _WARNED_CPU_FLAGS = True
+    warnings.warn(f"MJX-JAX on XLA:CPU with its fusion emitters on: some models run orders of magnitude slower "
+                  f"(PegInsertion's chain string: 17 s per forward pass instead of 6 ms). Start the process with "
+                  f"XLA_FLAGS={CPU_XLA_FLAG} (the mjxrl command does), or call mjxrl.physics.use_cpu_xla_flags() "
+                  "before JAX runs anything", RuntimeWarning, stacklevel=3)
+
+
 def check_solver_loop(loop: str) -> None:
     """Reject an unknown ``solver_loop`` (see :func:`solve`), listing the valid ones."""
     if loop not in SOLVER_LOOPS:
@@ -135,6 +171,8 @@ def load(
     if impl == "native":
         sim = native.Simulator(mj_model, n_substeps, threads, native.DEFAULT_DERIVED if fields is None else tuple(fields))
         return Physics(mj_model=mj_model, model=None, n_substeps=n_substeps, impl=impl, sim=sim)
+    if impl == "jax":
+        _warn_cpu_fusion_emitters()
     model = mjx.put_model(mj_model, impl=impl)
     return Physics(mj_model=mj_model, model=model, n_substeps=n_substeps, impl=impl, solver_loop=solver_loop)
 

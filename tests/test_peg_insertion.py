@@ -1,6 +1,6 @@
 """PegInsertion: the string, the reward and termination, the camera, the scripted expert, demos.
 
-Native physics throughout (the CPU path); MJX-JAX agreement is the slow test at the end.
+Native physics throughout (the CPU path); MJX-JAX agreement is the test at the end.
 """
 
 from __future__ import annotations
@@ -167,10 +167,11 @@ def _tip_track(impl: str, string: str, steps: int = 5):
     return np.asarray(run(jax.random.PRNGKey(1)))
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("string", ["tendon", "chain"])
 def test_native_and_mjx_jax_agree_on_the_swinging_peg(string):
     """500 physics steps (5 agent steps) of a swinging peg: MJX-JAX follows native MuJoCo's
-    peg tip within 1 mm."""
+    peg tip within 1 mm (measured: 0.005 mm tendon, 0.010 mm chain). About 25 s each on the
+    CPU with XLA's CPU fusion emitters off (conftest.py, as the mjxrl command runs); with them
+    on, the chain's MJX forward pass alone takes ~17 s and this never finishes in CI time."""
     native, mjx = _tip_track("native", string), _tip_track("jax", string)
     assert np.abs(native - mjx).max() < 1e-3, np.abs(native - mjx).max()
