@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from mjxrl import checkpoint, files, loops, physics
+from mjxrl import checkpoint, files, loops
 from mjxrl import config as config_lib
 from mjxrl.algos import exploration as ae
 from mjxrl.algos import inverse_dynamics as idm
@@ -218,7 +218,6 @@ def run_experiment(exp: str, task: str, budget: Budget, quick: bool, methods: li
 
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point."""
-    physics.use_cpu_xla_flags()  # before JAX starts (mjxrl.physics.CPU_XLA_FLAG)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("experiment", choices=EXPERIMENTS)
     p.add_argument("--tasks", default=",".join(TASKS), help=f"comma-separated, from {', '.join(TASKS)}")

@@ -53,7 +53,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxrl import checkpoint, core, demos as demos_lib, loops, physics
+from mjxrl import checkpoint, core, demos as demos_lib, loops
 from mjxrl.algos.ddpg import noise
 from mjxrl.algos.latent import models
 
@@ -325,7 +325,6 @@ def _table(exp: str, task: str, runs: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point."""
-    physics.use_cpu_xla_flags()  # before JAX starts (mjxrl.physics.CPU_XLA_FLAG)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("experiment", choices=EXPERIMENTS)
     p.add_argument("--seeds", type=int, default=0, help="0: the budget's")

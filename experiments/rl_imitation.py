@@ -43,7 +43,7 @@ import pathlib
 import time
 from typing import Any
 
-from mjxrl import checkpoint, loops, physics
+from mjxrl import checkpoint, loops
 
 from experiments import common
 
@@ -202,7 +202,6 @@ def _table(task: str, runs: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point."""
-    physics.use_cpu_xla_flags()  # before JAX starts (mjxrl.physics.CPU_XLA_FLAG)
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("experiment", choices=EXPERIMENTS)
     p.add_argument("--tasks", default=None, help=f"comma-separated, from {', '.join(TASKS)} "

@@ -375,11 +375,19 @@ def init_distributed() -> bool:
     return False
 
 
+def _asks_for_mjx_jax(argv: list[str]) -> bool:
+    """Whether the command line asks for MJX-JAX physics (``--impl jax``, ``env.impl=jax``, ...)."""
+    words = " ".join(argv).replace("=", " ").split()
+    return any(a in ("--impl", "env.impl", "train.impl") and b == "jax" for a, b in zip(words, words[1:]))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mjxrl`` command."""
-    from mjxrl import physics
+    argv = sys.argv[1:] if argv is None else argv
+    if _asks_for_mjx_jax(argv):
+        from mjxrl import physics
 
-    physics.use_cpu_xla_flags()  # before JAX starts its backends (physics.CPU_XLA_FLAG says why)
+        physics.use_cpu_xla_flags()  # before JAX starts its backends (physics.CPU_XLA_FLAG says why)
     parser = argparse.ArgumentParser(
         prog="mjxrl",
         description="Accelerator-native robot learning on MuJoCo MJX.",

@@ -97,17 +97,20 @@ def resolve_impl(impl: str, device: str | None = None) -> str:
     return impl
 
 
-# XLA:CPU's fusion emitters (the default since jax 0.5) compile some MJX-JAX graphs into code
-# that runs orders of magnitude slow: the forward pass of PegInsertion's chain string took
-# 17 s instead of 6 ms (its kinematics alone 18.5 s), and MJX compiles ~10 % faster without
-# them (benchmarks/NOTES.md, physics entry "XLA:CPU fusion emitters"). CPU only; no effect on GPUs.
+# XLA:CPU's fusion emitters (its default) compile some MJX-JAX graphs into code that runs
+# orders of magnitude slow: the forward pass of PegInsertion's chain string took 17 s instead
+# of 6 ms (its kinematics alone 18.5 s), and MJX's tests ran ~10 % faster without them; but
+# PPO on native physics trains 20-35 % slower without them (the networks' updates), so the flag
+# is for processes that run MJX-JAX on a CPU only (benchmarks/NOTES.md, "XLA:CPU fusion
+# emitters"). CPU only; no effect on GPUs.
 CPU_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
 def use_cpu_xla_flags() -> bool:
     """Add :data:`CPU_XLA_FLAG` to ``XLA_FLAGS`` unless the option is already set there (either
     way). XLA reads the variable when JAX starts its backends, so call this first thing in a
-    process (the ``mjxrl`` command and the experiments do). Returns whether the flag is in effect."""
+    process that runs MJX-JAX on a CPU (the ``mjxrl`` command does with ``--impl jax``). Returns
+    whether the flag is in effect."""
     import os
 
     flags = os.environ.get("XLA_FLAGS", "")
@@ -129,7 +132,7 @@ def _warn_cpu_fusion_emitters() -> None:
     _WARNED_CPU_FLAGS = True
     warnings.warn(f"MJX-JAX on XLA:CPU with its fusion emitters on: some models run orders of magnitude slower "
                   f"(PegInsertion's chain string: 17 s per forward pass instead of 6 ms). Start the process with "
-                  f"XLA_FLAGS={CPU_XLA_FLAG} (the mjxrl command does), or call mjxrl.physics.use_cpu_xla_flags() "
+                  f"XLA_FLAGS={CPU_XLA_FLAG} (the mjxrl command does with --impl jax), or call mjxrl.physics.use_cpu_xla_flags() "
                   "before JAX runs anything", RuntimeWarning, stacklevel=3)
 
 

@@ -6,8 +6,6 @@ import os
 import pathlib
 
 os.environ.setdefault("MUJOCO_GL", "disable")
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):  # as the mjxrl command runs
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_cpu_use_fusion_emitters=false".strip()
 
 import jax  # noqa: E402
 

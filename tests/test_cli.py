@@ -161,3 +161,10 @@ def test_progress_is_lines_off_a_terminal_and_a_bar_on_request(monkeypatch):
     monkeypatch.setenv("MJXRL_PROGRESS", "fancy")
     with pytest.raises(ValueError, match="MJXRL_PROGRESS='fancy' is not a progress mode; valid: auto, bar, lines"):
         progress.Progress(1, "job", stream=io.StringIO())
+
+
+def test_mjx_jax_runs_get_the_cpu_xla_flag_and_others_do_not():
+    asks = cli._asks_for_mjx_jax
+    assert asks(["train", "PegInsertion", "--impl", "jax"]) and asks(["train", "X", "--impl=jax"])
+    assert asks(["train", "X", "--set", "env.impl=jax"]) and asks(["demos", "collect", "X", "--impl", "jax"])
+    assert not asks(["train", "CheetahRun"]) and not asks(["train", "X", "--impl", "native"])

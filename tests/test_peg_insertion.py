@@ -1,6 +1,6 @@
 """PegInsertion: the string, the reward and termination, the camera, the scripted expert, demos.
 
-Native physics throughout (the CPU path); MJX-JAX agreement is the test at the end.
+Native physics throughout (the CPU path); MJX-JAX agreement is the test at the end (its MJX side in a subprocess).
 """
 
 from __future__ import annotations
@@ -167,11 +167,31 @@ def _tip_track(impl: str, string: str, steps: int = 5):
     return np.asarray(run(jax.random.PRNGKey(1)))
 
 
+def _mjx_tip_track(string: str) -> np.ndarray:
+    """:func:`_tip_track` on MJX-JAX, in a fresh process started with :data:`physics.CPU_XLA_FLAG`."""
+    import json
+    import os
+    import pathlib
+    import subprocess
+    import sys
+
+    from mjxrl import physics
+
+    here = pathlib.Path(__file__).resolve().parent
+    code = (f"import sys, json; sys.path.insert(0, {str(here)!r}); from test_peg_insertion import _tip_track; "
+            f"print(json.dumps(_tip_track('jax', {string!r}).tolist()))")
+    env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {physics.CPU_XLA_FLAG}".strip(),
+           "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return np.asarray(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
 @pytest.mark.parametrize("string", ["tendon", "chain"])
 def test_native_and_mjx_jax_agree_on_the_swinging_peg(string):
     """500 physics steps (5 agent steps) of a swinging peg: MJX-JAX follows native MuJoCo's
-    peg tip within 1 mm (measured: 0.005 mm tendon, 0.010 mm chain). About 25 s each on the
-    CPU with XLA's CPU fusion emitters off (conftest.py, as the mjxrl command runs); with them
-    on, the chain's MJX forward pass alone takes ~17 s and this never finishes in CI time."""
-    native, mjx = _tip_track("native", string), _tip_track("jax", string)
+    peg tip within 1 mm (measured: 0.005 mm tendon, 0.010 mm chain). The MJX side runs in a
+    process with XLA's CPU fusion emitters off (:data:`mjxrl.physics.CPU_XLA_FLAG`): with them
+    the chain's MJX forward pass alone takes ~17 s and this would not finish in CI time."""
+    native, mjx = _tip_track("native", string), _mjx_tip_track(string)
     assert np.abs(native - mjx).max() < 1e-3, np.abs(native - mjx).max()
