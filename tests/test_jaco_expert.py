@@ -123,12 +123,18 @@ def test_old_format_fetch_file_still_loads(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="not met yet: with mujoco 4.0.1 / mujoco-mjx 3.17 the block lifts >= 0.15 m on "
-                   "both backends but MJX-JAX's height trails native's by up to 4.8 mm during the lift (2 mm asked)")
+                   "both backends but MJX-JAX's height trails native's by up to 4.4 mm from step 63 on (2 mm asked): "
+                   "for the same states MJX-JAX's capsule-box collision (capsule_convex) drops a shallow fingertip "
+                   "contact native MuJoCo keeps (benchmarks.contact_parity)")
 def test_native_grasp_replays_in_mjx_jax():
     """The expert's native controls, open loop on MJX-JAX (B = 1, one compile): the block's
     centre ends >= 0.15 m above the table and its height stays within 2 mm of native's (the
-    target; measured up to 4.8 mm apart from step 63 on, so this is a strict xfail until the
-    gap is closed)."""
+    target; measured up to 4.4 mm apart from step 63 on, so this is a strict xfail until the
+    gap is closed). Cause, from ``python -m benchmarks.contact_parity``: at the steps where the
+    gap opens (61-65), native MuJoCo (and ``mj_geomDistance``) find finger tip 2 0.01-0.07 mm inside
+    the block and MJX-JAX finds no contact for that pair in the same state, at any margin;
+    the unbalanced pinch lets the block sag. Closing it needs a collision MJX computes right
+    (e.g. sphere fingertips) or a fixed ``capsule_convex`` upstream."""
     native = mjxrl.make("JacoLift", impl="native", pixels=False)
     policy = experts.get("JacoLift", native)
     key = jax.random.PRNGKey(0)
