@@ -69,7 +69,40 @@ def _check_options(options: dict | None) -> None:
                          "restart by themselves: same-step autoreset)")
 
 
-class VectorEnv(gymnasium.vector.VectorEnv):
+class _JittedView:
+    """What both Gymnasium views share: jitted ``reset``/``step`` of an mjxrl env (batched or not),
+    the observation view, seeding and the action check. Listed first among the bases, so that
+    its ``super().reset`` is Gymnasium's (which seeds ``np_random``)."""
+
+    _what = ("action has", "this env")  # the shape error's words: the argument, the env
+
+    def _jit(self, reset, step, obs_key: str | None) -> None:
+        self.obs_key = obs_key
+        self._reset = jax.jit(reset)
+        self._step = jax.jit(step)
+        self._state: core.EnvState | None = None
+
+    def _view(self, obs: dict[str, np.ndarray]) -> Any:
+        return obs[self.obs_key] if self.obs_key is not None else obs
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict[str, Any]]:
+        """Start the episode(s); ``seed`` makes the starts reproducible."""
+        _check_options(options)
+        super().reset(seed=seed)
+        self._state = self._reset(_seed_key(seed, self.np_random))
+        return self._view(jax.device_get(self._state.obs)), {}
+
+    def _advance(self, action: Any) -> core.EnvState:
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        action = np.asarray(action, np.float32)
+        if action.shape != self.action_space.shape:
+            raise ValueError(f"{self._what[0]} shape {action.shape}; {self._what[1]} takes {self.action_space.shape}")
+        self._state = self._step(self._state, jnp.asarray(action))
+        return self._state
+
+
+class VectorEnv(_JittedView, gymnasium.vector.VectorEnv):
     """``num_envs`` copies of an mjxrl env as a Gymnasium vector env (module docstring).
 
     Args:
@@ -79,39 +112,21 @@ class VectorEnv(gymnasium.vector.VectorEnv):
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+    _what = ("actions have", "this vector env")
 
     def __init__(self, env: core.Env, num_envs: int, obs_key: str | None = None):
         self.env = env
         self.num_envs = num_envs
-        self.obs_key = obs_key
         self._vec = wrappers.VecEnv(env, num_envs)
+        self._jit(self._vec.reset, self._vec.step, obs_key)
         self.single_observation_space = observation_space(env, obs_key)
         self.single_action_space = action_space(env)
         self.observation_space = gymnasium.vector.utils.batch_space(self.single_observation_space, num_envs)
         self.action_space = gymnasium.vector.utils.batch_space(self.single_action_space, num_envs)
-        self._reset = jax.jit(self._vec.reset)
-        self._step = jax.jit(self._vec.step)
-        self._state: core.EnvState | None = None
-
-    def _view(self, obs: dict[str, np.ndarray]) -> Any:
-        return obs[self.obs_key] if self.obs_key is not None else obs
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict[str, Any]]:
-        """Start every env's episode; ``seed`` makes the starts reproducible."""
-        _check_options(options)
-        super().reset(seed=seed)
-        self._state = self._reset(_seed_key(seed, self.np_random))
-        obs = jax.device_get(self._state.obs)
-        return self._view(obs), {}
 
     def step(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """Step every env with ``actions`` ``[num_envs, action_size]`` (clipped to [-1, 1])."""
-        if self._state is None:
-            raise RuntimeError("call reset() before step()")
-        actions = np.asarray(actions, np.float32)
-        if actions.shape != self.action_space.shape:
-            raise ValueError(f"actions have shape {actions.shape}; this vector env takes {self.action_space.shape}")
-        self._state = s = self._step(self._state, jnp.asarray(actions))
+        s = self._advance(actions)
         host = jax.device_get((s.obs, s.reward, s.terminated, s.truncated, s.final_obs, s.metrics,
                                s.stats.done_return, s.stats.done_length, s.stats.done_metrics))  # one transfer
         obs, reward, terminated, truncated, final_obs, metrics, done_return, done_length, done_metrics = host
@@ -139,7 +154,7 @@ class VectorEnv(gymnasium.vector.VectorEnv):
         return info
 
 
-class Env(gymnasium.Env):
+class Env(_JittedView, gymnasium.Env):
     """One mjxrl env as a ``gymnasium.Env`` (jitted ``reset``/``step``, host arrays out).
 
     No autoreset: after ``terminated`` or ``truncated`` call ``reset``. Observations as in
@@ -147,34 +162,17 @@ class Env(gymnasium.Env):
     """
 
     metadata = {"render_modes": []}
+    _what = ("action has", "this env")
 
     def __init__(self, env: core.Env, obs_key: str | None = None):
         self.env = env
-        self.obs_key = obs_key
         self.observation_space = observation_space(env, obs_key)
         self.action_space = action_space(env)
-        self._reset = jax.jit(env.reset)
-        self._step = jax.jit(env.step)
-        self._state: core.EnvState | None = None
-
-    def _view(self, obs: dict[str, np.ndarray]) -> Any:
-        return obs[self.obs_key] if self.obs_key is not None else obs
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[Any, dict[str, Any]]:
-        """Start an episode; ``seed`` makes it reproducible."""
-        _check_options(options)
-        super().reset(seed=seed)
-        self._state = self._reset(_seed_key(seed, self.np_random))
-        return self._view(jax.device_get(self._state.obs)), {}
+        self._jit(env.reset, env.step, obs_key)
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         """One control step with ``action`` ``[action_size]`` (clipped to [-1, 1])."""
-        if self._state is None:
-            raise RuntimeError("call reset() before step()")
-        action = np.asarray(action, np.float32)
-        if action.shape != self.action_space.shape:
-            raise ValueError(f"action has shape {action.shape}; this env takes {self.action_space.shape}")
-        self._state = s = self._step(self._state, jnp.asarray(action))
+        s = self._advance(action)
         obs, reward, terminated, truncated, metrics = jax.device_get(
             (s.obs, s.reward, s.terminated, s.truncated, s.metrics))
         info = {k: np.asarray(v) for k, v in metrics.items()}
