@@ -11,6 +11,8 @@ This separates a collision difference (a contact one backend does not generate f
 same state) from a dynamics one.
 
     python -m benchmarks.contact_parity --env-id JacoLift --geom block_0 --out benchmarks/results/cpu_contact_parity_jaco_lift.json
+    python -m benchmarks.contact_parity --env-id JacoLift --set fingertip_spheres=0 \
+        --out benchmarks/results/cpu_contact_parity_jaco_lift-capsules.json
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from mujoco import mjx
 import mjxrl
 from benchmarks.jaco_throughput import source_commit
 from benchmarks.train_throughput import _write, device_name, versions
-from mjxrl import experts
+from mjxrl import experts, physics
 
 
 def _expert_episode(env, env_id: str, key: jax.Array):
@@ -61,10 +63,14 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", required=True, help="JSON file to write")
     p.add_argument("--env-id", default="JacoLift")
     p.add_argument("--geom", default="block_0", help="contacts involving this geom are compared")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="env config override on both backends, e.g. fingertip_spheres=0 (repeatable)")
     args = p.parse_args(argv)
+    overrides = dict(kv.split("=", 1) for kv in args.set)
+    physics.use_cpu_xla_flags()  # MJX-JAX of the arm on XLA:CPU (before JAX starts its backends)
     jax.config.update("jax_default_matmul_precision", "float32")
     command = " ".join(["python -m benchmarks.contact_parity"] + (sys.argv[1:] if argv is None else argv))
-    native = mjxrl.make(args.env_id, impl="native", pixels=False)
+    native = mjxrl.make(args.env_id, impl="native", pixels=False, **overrides)
     m = native.physics.mj_model
     target = m.geom(args.geom).id
     actions, qpos, qvel, ctrl = _expert_episode(native, args.env_id, jax.random.PRNGKey(0))
@@ -86,7 +92,7 @@ def main(argv: list[str] | None = None) -> None:
         differing += bool(only_native or only_mjx)
         steps.append({"step": t, "native_pairs": len(nat), "mjx_pairs": len(mj), "only_native_mm": only_native,
                       "only_mjx_mm": only_mjx})
-    env = mjxrl.make(args.env_id, impl="jax", pixels=False)
+    env = mjxrl.make(args.env_id, impl="jax", pixels=False, **overrides)
     body_z = lambda s: s.data.xpos[m.geom_bodyid[target], 2]  # noqa: E731
 
     @jax.jit
@@ -98,7 +104,7 @@ def main(argv: list[str] | None = None) -> None:
     gap = np.abs(z_mjx - z_native) * 1e3
     first = int(np.argmax(gap > 1.0)) if (gap > 1.0).any() else None
     row = {"device": device_name(), "versions": versions(), "commit": source_commit(), "command": command,
-           "env_id": args.env_id, "geom": args.geom, "steps": len(qpos), "steps_with_differing_contacts": differing,
+           "env_id": args.env_id, "overrides": overrides, "geom": args.geom, "steps": len(qpos), "steps_with_differing_contacts": differing,
            "height_gap_max_mm": float(gap.max()), "height_gap_first_step_over_1mm": first,
            "height_gap_mm": [round(float(g), 3) for g in gap], "per_step": steps}
     _write(args.out, [row])

@@ -55,6 +55,11 @@ Deviations from dm_control's model (all for MJX-JAX, the same model on every bac
     cylinder-mesh or mesh margin support, and meshes are costly). The robot collides
     through invisible capsules fitted to each link's, the palm's and each finger segment's
     mesh vertices (:func:`fit_capsule`); box fingertips let the block slip, capsules do not.
+    Against the blocks each fingertip is a row of ``fingertip_spheres`` (4) spheres along
+    its capsule instead (the capsule still meets the table): MJX-JAX's capsule-box test
+    (``capsule_convex``) drops shallow fingertip contacts native MuJoCo keeps, and the grasp
+    then differs between backends by millimetres; sphere-box is exact on both
+    (``benchmarks/NOTES.md``, contact_parity). Four keeps the static contact budget at 96.
     The robot does not collide with itself (dm_control excludes only adjacent bodies);
     it collides with the blocks and the table, the blocks with each other and the table.
   * Friction: robot colliders have sliding friction 0.5 and the table 0.4 (dm_control's
@@ -101,8 +106,10 @@ BLOCK_RGBA = ((1.0, 0.5, 0.1, 1.0), (1.0, 0.45, 0.75, 1.0))  # orange, pink
 ROBOT_FRICTION, TABLE_FRICTION = 0.5, 0.4
 HARD_SOLIMP, HARD_SOLREF = (0.99, 0.999, 0.001, 0.5, 2.0), (0.01, 1.0)  # dm_control's common.xml
 # collision bits: a pair collides when one's contype meets the other's conaffinity
-_ROBOT, _BLOCK = 1, 2
-_GROUPS = {"robot": (_ROBOT, 0), "block": (_BLOCK, _ROBOT | _BLOCK), "table": (0, _ROBOT | _BLOCK)}
+_ROBOT, _BLOCK, _TIP_ON_BLOCK, _TIP_ON_TABLE = 1, 2, 4, 8
+_GROUPS = {"robot": (_ROBOT, 0), "block": (_BLOCK, _ROBOT | _BLOCK | _TIP_ON_BLOCK),
+           "table": (0, _ROBOT | _BLOCK | _TIP_ON_TABLE), "tip_on_block": (_TIP_ON_BLOCK, 0),
+           "tip_on_table": (_TIP_ON_TABLE, 0)}
 _COLLIDER_GROUP = 3  # invisible by default (MuJoCo shows groups 0-2)
 # mesh geom -> collider name; every robot mesh with volume gets a capsule (the base is
 # fused into the world and never moves, the insert lies inside the palm)
@@ -191,12 +198,31 @@ def _add_actuators(spec: mujoco.MjSpec) -> None:
         act.forcerange = [-force, force]
 
 
+def spheres_along(start: np.ndarray, end: np.ndarray, n: int) -> np.ndarray:
+    """``n`` >= 2 sphere centres evenly spaced from ``start`` to ``end`` (n, 3)."""
+    if n < 2:
+        raise ValueError(f"fingertip_spheres must be 0 (capsules) or >= 2, got {n}")
+    return start + np.linspace(0.0, 1.0, n)[:, None] * (end - start)
+
+
+def _add_collider(body, name: str, kind, radius: float, group: str, **where) -> None:
+    finger = "finger" in name
+    col = body.add_geom(
+        name=name, type=kind, size=[radius, 0, 0], mass=0.0, group=_COLLIDER_GROUP, rgba=[0.9, 0.2, 0.2, 0.5],
+        friction=[ROBOT_FRICTION, 0.005, 0.0001], solimp=HARD_SOLIMP, solref=HARD_SOLREF, condim=4 if finger else 3,
+        margin=0.0, **where,
+    )
+    col.contype, col.conaffinity = _GROUPS[group]
+    col.material = col.meshname = ""
+
+
 def build_arm_scene(
     block_sizes: tuple[float, ...] = (0.05,),
     block_masses: tuple[float, ...] | None = None,
     *,
     solver_iterations: int = 10,
     ls_iterations: int = 10,
+    fingertip_spheres: int = 0,
 ) -> mujoco.MjSpec:
     """dm_control's Jaco on a table with cube blocks, edited for MJX (module docstring).
 
@@ -205,6 +231,10 @@ def build_arm_scene(
         geoms of the same name, coloured orange, pink, ...); empty for none.
       block_masses: mass of each block (default 0.1 kg each).
       solver_iterations, ls_iterations: Newton solver limits.
+      fingertip_spheres: 0 for capsule fingertips; n >= 2: against the blocks each fingertip
+        is n spheres of its capsule's radius spaced evenly along its segment
+        (:func:`spheres_along`, named ``finger_tip_<i>_col_<j>``), and the capsule collides
+        with the table only.
 
     Returns the spec (compile it, or add task objects first: a peg, a string, ...). Robot
     colliders are named ``<link>_col`` (:data:`COLLIDERS`); the table geom ``table``.
@@ -218,13 +248,14 @@ def build_arm_scene(
             geom.margin = 0.0
     for mesh_geom, name in COLLIDERS.items():
         start, end, radius = fit_capsule(_mesh_vertices_in_body(probe, probe.geom(mesh_geom).id))
-        col = spec.geom(mesh_geom).parent.add_geom(
-            name=name, type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=np.concatenate([start, end]), size=[radius, 0, 0],
-            mass=0.0, group=_COLLIDER_GROUP, rgba=[0.9, 0.2, 0.2, 0.5], friction=[ROBOT_FRICTION, 0.005, 0.0001],
-            solimp=HARD_SOLIMP, solref=HARD_SOLREF, condim=4 if "finger" in name else 3, margin=0.0,
-        )
-        col.contype, col.conaffinity = _GROUPS["robot"]
-        col.material = col.meshname = ""
+        body = spec.geom(mesh_geom).parent
+        if fingertip_spheres and name.startswith("finger_tip"):
+            for j, centre in enumerate(spheres_along(start, end, fingertip_spheres)):
+                _add_collider(body, f"{name}_{j}", mujoco.mjtGeom.mjGEOM_SPHERE, radius, "tip_on_block", pos=centre)
+            _add_collider(body, name, mujoco.mjtGeom.mjGEOM_CAPSULE, radius, "tip_on_table",
+                          fromto=np.concatenate([start, end]))
+        else:
+            _add_collider(body, name, mujoco.mjtGeom.mjGEOM_CAPSULE, radius, "robot", fromto=np.concatenate([start, end]))
     _add_actuators(spec)
     spec.body("b_base").pos = ARM_OFFSET
     world = spec.worldbody
@@ -330,6 +361,9 @@ class JacoConfig(core.EnvConfig):
         top face, so it rests on it even with a 5 % size change).
       stack_gap: 0.01: orange's lowest corner within 1 cm of pink's highest (resting on it;
         a tilted cube or a small bounce still counts).
+
+    Collision: fingertip_spheres: spheres per fingertip against the blocks (0: the fitted
+      capsule, which MJX-JAX collides less exactly; module docstring).
     """
 
     episode_length: int = 100
@@ -346,6 +380,7 @@ class JacoConfig(core.EnvConfig):
     lift_height: float = 0.05
     stack_xy: float = 0.02
     stack_gap: float = 0.01
+    fingertip_spheres: int = 4
     # domain randomisation (off by default): ranges are absolute (size, mass, friction)
     # or scale factors of the model's values (dynamics)
     randomise: bool = False
@@ -365,6 +400,8 @@ class JacoConfig(core.EnvConfig):
         super().validate()
         if self.solver_iterations < 1 or self.ls_iterations < 1:
             raise ValueError("solver_iterations and ls_iterations must be >= 1")
+        if self.fingertip_spheres == 1 or self.fingertip_spheres < 0:
+            raise ValueError(f"fingertip_spheres must be 0 (capsules) or >= 2, got {self.fingertip_spheres}")
         if self.image_size < 1:
             raise ValueError(f"image_size must be >= 1, got {self.image_size}")
         for name in ("block_size", "block_mass", "reach_distance", "lift_height", "stack_xy", "stack_gap"):
@@ -453,7 +490,7 @@ class JacoEnv(core.Env):
         n = self.task.num_blocks
         largest = max(config.block_size, config.block_size_range[1]) if config.randomise else config.block_size
         spec = build_arm_scene((largest,) * n, (config.block_mass,) * n, solver_iterations=config.solver_iterations,
-                               ls_iterations=config.ls_iterations)
+                               ls_iterations=config.ls_iterations, fingertip_spheres=config.fingertip_spheres)
         m = spec.compile()
         self._block_geoms = np.array([m.geom(f"block_{i}").id for i in range(n)])
         self._block_bodies = np.array([m.body(f"block_{i}").id for i in range(n)])

@@ -358,10 +358,11 @@ CACHE = experts.CACHE / "demos"
 
 
 def _observation_digest(env: core.Env) -> str:
-    """A short digest of the env's observation keys and shapes: the same task with other
-    observations (pixels on or off) caches its demonstrations in another file."""
+    """A short digest of the env's observation keys and shapes and of its config: the same
+    task with other observations (pixels on or off) or another model setting (e.g. the
+    fingertip colliders) caches its demonstrations in another file."""
     spec = sorted((k, tuple(v)) for k, v in env.observation_shapes().items())
-    return hashlib.sha1(repr(spec).encode()).hexdigest()[:8]
+    return hashlib.sha1(repr((spec, getattr(env, "config", None))).encode()).hexdigest()[:8]
 
 
 def cached_split(env: core.Env, env_id: str, train: int, held_out: int, *, seed: int = 0,

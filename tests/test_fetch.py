@@ -3,6 +3,8 @@ replay, expert floors, demonstrations. (Reference parity: tests/test_fetch_oracl
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -261,6 +263,10 @@ def test_demo_cache_is_keyed_by_expert_version_and_rewritten_when_damaged(tmp_pa
     monkeypatch.setattr(env, "observation_shapes", lambda: {**shapes, "pixels": (8, 8, 3)})
     demos.cached_split(env, "FetchReach", 6, 4, cache=tmp_path, verbose=False)
     assert calls == [10, 10, 10] and len(list(tmp_path.glob("*.npz"))) == 2 and path.exists()
+    # so is another model setting of the same task
+    monkeypatch.setattr(env, "config", dataclasses.replace(env.config, solver_iterations=env.config.solver_iterations + 1))
+    demos.cached_split(env, "FetchReach", 6, 4, cache=tmp_path, verbose=False)
+    assert calls == [10, 10, 10, 10] and len(list(tmp_path.glob("*.npz"))) == 3
 
 
 def test_cli_demos_collect(tmp_path, capsys):

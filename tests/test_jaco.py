@@ -38,9 +38,22 @@ def test_model_edits(clear):
     m = clear.physics.mj_model
     colliding = [g for g in range(m.ngeom) if m.geom_contype[g] or m.geom_conaffinity[g]]
     types = {G(m.geom_type[g]) for g in colliding}
-    assert types == {G.mjGEOM_PLANE, G.mjGEOM_CAPSULE, G.mjGEOM_BOX}, "meshes and ring cylinders are visual only"
-    robot = [g for g in colliding if m.geom(g).name.endswith("_col")]
-    assert len(robot) == len(jaco.COLLIDERS) and all(m.geom_conaffinity[g] == 0 for g in robot), "no self-collision"
+    assert types == {G.mjGEOM_PLANE, G.mjGEOM_CAPSULE, G.mjGEOM_SPHERE, G.mjGEOM_BOX}, "meshes and rings visual only"
+    robot = [g for g in colliding if "_col" in m.geom(g).name]
+    n_spheres = clear.config.fingertip_spheres
+    assert len(robot) == len(jaco.COLLIDERS) + 3 * n_spheres
+    assert all(m.geom_conaffinity[g] == 0 for g in robot), "no self-collision"
+
+    def collide(a: str, b: str) -> bool:
+        a, b = m.geom(a).id, m.geom(b).id
+        return bool(m.geom_contype[a] & m.geom_conaffinity[b] or m.geom_contype[b] & m.geom_conaffinity[a])
+
+    for i in (1, 2, 3):  # against blocks the fingertip's spheres, against the table its capsule
+        spheres = [f"finger_tip_{i}_col_{j}" for j in range(n_spheres)]
+        assert all(G(m.geom_type[m.geom(s).id]) == G.mjGEOM_SPHERE for s in spheres)
+        assert all(collide(s, "block_0") and not collide(s, "table") for s in spheres)
+        assert collide(f"finger_tip_{i}_col", "table") and not collide(f"finger_tip_{i}_col", "block_0")
+    assert collide("palm_col", "block_0") and collide("palm_col", "table") and collide("block_0", "block_1")
     assert m.opt.noslip_iterations == 0 and m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
     assert m.nu == 9 and m.njnt == 9 + 2 and clear.dt == pytest.approx(0.05) and clear.episode_length == 1000
     np.testing.assert_allclose(m.actuator_gainprm[:, 0], [500] * 6 + [10] * 3)
@@ -57,6 +70,13 @@ def test_model_edits(clear):
         inside = np.linalg.norm(verts - (a + t[:, None] * seg), axis=1) <= r + 1e-9
         assert inside.mean() > 0.6, col
         np.testing.assert_allclose(m.geom_size[m.geom(col).id, 0], r, rtol=1e-6)
+
+
+def test_fingertip_spheres_are_validated():
+    with pytest.raises(ValueError, match="fingertip_spheres must be 0"):
+        mjxrl.make("JacoLift", impl="native", pixels=False, fingertip_spheres=1)
+    centres = jaco.spheres_along(np.zeros(3), np.array([0.0, 0.0, 0.03]), 4)
+    np.testing.assert_allclose(centres[:, 2], [0.0, 0.01, 0.02, 0.03])
 
 
 def test_static_contact_budget(clear):

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import flagged_process
 import mjxrl
 from mjxrl import demos, experts, rollout
 from mjxrl.envs import jaco
@@ -121,23 +122,10 @@ def test_old_format_fetch_file_still_loads(tmp_path):
     env.reset_to(data.episode_start(0, env), jax.random.PRNGKey(0))
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not met yet: with mujoco 4.0.1 / mujoco-mjx 3.17 the block lifts >= 0.15 m on "
-                   "both backends but MJX-JAX's height trails native's by up to 4.4 mm from step 63 on (2 mm asked): "
-                   "for the same states MJX-JAX's capsule-box collision (capsule_convex) drops a shallow fingertip "
-                   "contact native MuJoCo keeps (benchmarks.contact_parity)")
-def test_native_grasp_replays_in_mjx_jax():
-    """The expert's native controls, open loop on MJX-JAX (B = 1, one compile): the block's
-    centre ends >= 0.15 m above the table and its height stays within 2 mm of native's (the
-    target; measured up to 4.4 mm apart from step 63 on, so this is a strict xfail until the
-    gap is closed). Cause, from ``python -m benchmarks.contact_parity``: at the steps where the
-    gap opens (61-65), native MuJoCo (and ``mj_geomDistance``) find finger tip 2 0.01-0.07 mm inside
-    the block and MJX-JAX finds no contact for that pair in the same state, at any margin;
-    the unbalanced pinch lets the block sag. Closing it needs a collision MJX computes right
-    (e.g. sphere fingertips) or a fixed ``capsule_convex`` upstream."""
+def _native_grasp() -> tuple[np.ndarray, np.ndarray]:
+    """One closed-loop native JacoLift expert episode (seed 0): its actions and the block's height."""
     native = mjxrl.make("JacoLift", impl="native", pixels=False)
     policy = experts.get("JacoLift", native)
-    key = jax.random.PRNGKey(0)
 
     @jax.jit
     def closed_loop(k):
@@ -148,17 +136,31 @@ def test_native_grasp_replays_in_mjx_jax():
 
         return jax.lax.scan(body, native.reset(k), jax.random.split(k, native.episode_length))[1]
 
-    actions, z_native = jax.device_get(closed_loop(key))
-    mjx_env = mjxrl.make("JacoLift", impl="jax", pixels=False)
+    return jax.device_get(closed_loop(jax.random.PRNGKey(0)))
+
+
+def _mjx_block_heights(actions: list) -> list:
+    """The block's height when ``actions`` run open loop on MJX-JAX from the same start (B = 1)."""
+    env = mjxrl.make("JacoLift", impl="jax", pixels=False)
 
     @jax.jit
-    def open_loop(k, actions):
+    def open_loop(k, acts):
         def body(s, a):
-            s = mjx_env.step(s, a)
-            return s, s.data.qpos[mjx_env._block_qpos[0] + 2]
+            s = env.step(s, a)
+            return s, s.data.qpos[env._block_qpos[0] + 2]
 
-        return jax.lax.scan(body, mjx_env.reset(k), actions)[1]
+        return jax.lax.scan(body, env.reset(k), acts)[1]
 
-    z_mjx = np.asarray(open_loop(key, jnp.asarray(actions)))
+    return np.asarray(open_loop(jax.random.PRNGKey(0), jnp.asarray(actions, jnp.float32))).tolist()
+
+
+def test_native_grasp_replays_in_mjx_jax():
+    """The expert's native controls, open loop on MJX-JAX: the block's centre ends >= 0.15 m
+    above the table and its height stays within 2 mm of native's (measured 0.15 mm with the
+    default 4 sphere fingertips; 4.9 mm with capsule fingertips, whose shallow contacts
+    MJX-JAX's capsule-box test drops, ``python -m benchmarks.contact_parity``). The MJX side
+    runs in a process with XLA's CPU fusion emitters off (``tests/flagged_process.py``)."""
+    actions, z_native = _native_grasp()
+    z_mjx = np.asarray(flagged_process.call("test_jaco_expert", "_mjx_block_heights", np.asarray(actions).tolist()))
     assert z_native[-1] >= 0.15 and z_mjx[-1] >= 0.15
     np.testing.assert_allclose(z_mjx, z_native, atol=2e-3)
