@@ -133,7 +133,7 @@ def render_states(mj_model: Any, qpos: np.ndarray, qvel: np.ndarray, camera: int
             states.update(mocap_pos=np.asarray(mocap_pos, np.float64), mocap_quat=np.asarray(mocap_quat, np.float64))
         meta = {"camera": int(camera), "height": int(height), "width": int(width)}
         np.savez(os.path.join(tmp, "states.npz"), meta=np.array(json.dumps(meta)), **states)
-        # software GL (Mesa's llvmpipe) renders a 320x240 frame in 20-50 ms on 2 busy cores
+        # software GL (Mesa's llvmpipe) is slow on a busy CPU: the budget grows with the frame count
         timeout = 120 + 1.0 * len(qpos)
         try:
             res = _run_worker([tmp], gl, timeout)

@@ -193,7 +193,7 @@ class Simulator:
         # call without params never sees another call's randomised model. Steps get
         # their own persistent batch: when a row comes back unchanged, the next step
         # continues from the position/velocity stages of the last one instead of
-        # recomputing them (measured: 1.4x on the cheetah, benchmarks/NOTES.md).
+        # recomputing them (the native_throughput benchmark measures the saving).
         key = (kind, nsim, pnames)
         with self._cache_lock:
             if key not in self._batches:

@@ -97,12 +97,11 @@ def resolve_impl(impl: str, device: str | None = None) -> str:
     return impl
 
 
-# XLA:CPU's fusion emitters (its default) compile some MJX-JAX graphs into code that runs
-# orders of magnitude slow: the forward pass of PegInsertion's chain string took 17 s instead
-# of 6 ms (its kinematics alone 18.5 s), and MJX's tests ran ~10 % faster without them; but
-# PPO on native physics trains 20-35 % slower without them (the networks' updates), so the flag
-# is for processes that run MJX-JAX on a CPU only (benchmarks/NOTES.md, "XLA:CPU fusion
-# emitters"). CPU only; no effect on GPUs.
+# XLA:CPU's fusion emitters (its default) compile some MJX-JAX graphs (deep kinematic chains:
+# the Jaco arm, PegInsertion's chain string) into code that runs orders of magnitude slower;
+# but PPO on native physics trains slower without them (the networks' updates), so the flag is
+# for processes that run MJX-JAX on a CPU only (the xla_cpu_flags benchmark notes). CPU only;
+# no effect on GPUs.
 CPU_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 
@@ -131,7 +130,7 @@ def _warn_cpu_fusion_emitters() -> None:
         return
     _WARNED_CPU_FLAGS = True
     warnings.warn(f"MJX-JAX on XLA:CPU with its fusion emitters on: some models run orders of magnitude slower "
-                  f"(PegInsertion's chain string: 17 s per forward pass instead of 6 ms). Start the process with "
+                  f"(deep kinematic chains such as the Jaco arm's). Start the process with "
                   f"XLA_FLAGS={CPU_XLA_FLAG} (the mjxrl command does with --impl jax), or call mjxrl.physics.use_cpu_xla_flags() "
                   "before JAX runs anything", RuntimeWarning, stacklevel=3)
 
@@ -247,9 +246,8 @@ def solve(m, data: mjx.Data, loop: str = "scan") -> mjx.Data:
     Both rely on MJX's private solver stages (mujoco/mujoco-mjx are bounded to their major
     versions in pyproject.toml; if a release moves them, this raises and names ``while``;
     ``tests/test_physics_solver.py``, slow, compares them with ``mjx.solve``, and CI checks
-    the default through the MJX-vs-native agreement in ``tests/test_native.py``). On an H200
-    at 2048 cheetahs ``scan`` steps 6 % faster than ``while`` and ``unrolled`` 3 % slower
-    (``benchmarks/results/gpu_profile.json``).
+    the default through the MJX-vs-native agreement in ``tests/test_native.py``). ``scan`` is the
+    default because it steps fastest of the three on a GPU (the gpu_profile benchmark).
     """
     if loop == "while" or m.opt.iterations == 1:
         return mjx.solve(m, data)

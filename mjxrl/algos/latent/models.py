@@ -157,9 +157,9 @@ def train_autoencoder(episodes: jax.Array, key: jax.Array, steps: int = 2000, ba
     def loss(p, mb):
         return autoencoder_loss(encoder, decoder, p, *mb, margin=margin)
 
-    # One jitted step per Python iteration rather than one lax.scan: on XLA:CPU the
-    # autoencoder's gradient step ran ~14x slower inside a scan body than as its own program
-    # (benchmarks/NOTES.md, ddpg_throughput); the frames are an argument, not a constant.
+    # One jitted step per Python iteration rather than one lax.scan: on XLA:CPU convolution
+    # gradients run many times slower inside a scan body than as their own program (the
+    # scan_conv benchmark); the frames are an argument, not a constant.
     @jax.jit
     def fit(p, o, data, k):
         k_ep, k_t, k_rep, k_rt = jax.random.split(k, 4)

@@ -43,8 +43,8 @@ class PPOConfig:
     # at every minibatch step with the current critic, normalised per minibatch: the critic
     # gets a fresh lambda-return backup every step instead of one per update, which matters
     # at long horizons (discount 0.995) with few updates; "batch" once per update with the
-    # rollout's critic, normalised over the batch (CheetahRun main job, 2 seeds: eval
-    # 332 / 531 with "batch", 585 / 500 with "minibatch"; benchmarks/NOTES.md)
+    # rollout's critic, normalised over the batch (the advantages A/B on the main job is in the
+    # train_throughput benchmark notes)
     advantages: Literal["batch", "minibatch"] = "minibatch"
     normalize_observations: bool = True
     max_grad_norm: float = 1.0
@@ -72,17 +72,17 @@ class PPOConfig:
     aux_learning_rate: float = 1e-4
     value_obs_key: str = "state"
     # matmul precision of the learner's networks (acting and updating): "highest" is float32;
-    # "high" lets GPUs use TF32 tensor cores (about 3x faster matmuls, 10-bit mantissa inputs),
+    # "high" lets GPUs use TF32 tensor cores (faster matmuls, 10-bit mantissa inputs),
     # "default" is the platform's default (bf16 passes on TPU). Physics is not affected.
     matmul_precision: Literal["highest", "high", "default"] = "highest"
     # dtype of the MLP networks' matmuls and activations (parameters, optimiser, losses and
     # log-probabilities stay float32): "bfloat16" for the update's memory- and math-bound
-    # value MLP on a GPU (benchmarks/NOTES.md, the traced PPO update); not for recurrent policies
+    # value MLP on a GPU (the gpu_profile benchmark traces the update); not for recurrent policies
     compute_dtype: Literal["float32", "bfloat16"] = "float32"
     # optimise all network parameters as one flat vector: the same update up to float
-    # rounding (Adam is elementwise; measured 9e-8 after one step), but each minibatch step
-    # carries 3 buffers instead of 3 per weight array through the update loop: ~22 % fewer
-    # HLO ops in a CheetahRun chunk, fewer small kernels and copies per step on a GPU
+    # rounding (Adam is elementwise), but each minibatch step carries 3 buffers instead of 3
+    # per weight array through the update loop: fewer HLO ops, fewer small kernels and copies
+    # per step on a GPU
     flat_optimizer: bool = True
 
     @property
