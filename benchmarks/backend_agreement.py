@@ -17,8 +17,8 @@ import time
 import jax
 import numpy as np
 
+from benchmarks.common import add_output_arguments, device_name, output_path, versions, write_rows
 import mjxrl
-from benchmarks.train_throughput import _write, device_name, versions
 
 
 def observations(env, keys, actions):
@@ -36,11 +36,12 @@ def observations(env, keys, actions):
 def main(argv: list[str] | None = None) -> None:
     """Measure each task, print a table, write JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True)
+    add_output_arguments(p)
     p.add_argument("--env-ids", default="FetchReach,FetchPush,FetchPickAndPlace,FetchSlide")
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--envs", type=int, default=4)
     args = p.parse_args(argv)
+    args.out = output_path(args, "backend_agreement")
     base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.backend_agreement"] + sys.argv[1:])}
     keys = jax.random.split(jax.random.PRNGKey(0), args.envs)
     rows = []
@@ -56,7 +57,7 @@ def main(argv: list[str] | None = None) -> None:
                          max_diff_per_step=per_step.tolist(), max_diff_per_dim_last_step=diff[-1].max(axis=0).tolist()))
         print(f"{env_id:>18} step 1 {per_step[0]:.2e}  step {args.steps} {per_step[-1]:.2e}  max {per_step.max():.2e}  "
               f"(MJX-JAX compile {compile_s:.0f} s)", flush=True)
-        _write(args.out, rows)
+        write_rows(args.out, rows)
     print(f"wrote {args.out}")
 
 

@@ -26,14 +26,13 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from benchmarks.common import add_output_arguments, parse_env_sets, device_name, output_path, source_commit, versions, write_rows
 import mjxrl
-from benchmarks.jaco_throughput import source_commit
-from benchmarks.train_throughput import _write, device_name, versions
 from mjxrl import experts, physics
 
 
 def _expert_episode(env, env_id: str, key: jax.Array):
-    policy = experts.get(env_id, env)
+    policy = experts.get(env)
 
     @jax.jit
     def run(k):
@@ -60,13 +59,14 @@ def _pairs(m, geoms, dists, target: int) -> dict[tuple[str, str], float]:
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True, help="JSON file to write")
+    add_output_arguments(p)
     p.add_argument("--env-id", default="JacoLift")
     p.add_argument("--geom", default="block_0", help="contacts involving this geom are compared")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+    p.add_argument("--set", action="append", default=[], metavar="[env.]KEY=VALUE",
                    help="env config override on both backends, e.g. fingertip_spheres=0 (repeatable)")
     args = p.parse_args(argv)
-    overrides = dict(kv.split("=", 1) for kv in args.set)
+    args.out = output_path(args, "contact_parity")
+    overrides = parse_env_sets(args.set)
     physics.use_cpu_xla_flags()  # MJX-JAX of the arm on XLA:CPU (before JAX starts its backends)
     jax.config.update("jax_default_matmul_precision", "float32")
     command = " ".join(["python -m benchmarks.contact_parity"] + (sys.argv[1:] if argv is None else argv))
@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> None:
            "env_id": args.env_id, "overrides": overrides, "geom": args.geom, "steps": len(qpos), "steps_with_differing_contacts": differing,
            "height_gap_max_mm": float(gap.max()), "height_gap_first_step_over_1mm": first,
            "height_gap_mm": [round(float(g), 3) for g in gap], "per_step": steps}
-    _write(args.out, [row])
+    write_rows(args.out, [row])
     print(f"device: {row['device']}")
     print(f"{args.env_id}, contacts with {args.geom}: {differing} of {len(qpos)} steps differ between backends")
     for s in steps:

@@ -31,9 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from benchmarks.exploration_throughput import _time as _median_time
-from benchmarks.jaco_throughput import source_commit
-from benchmarks.train_throughput import _write, device_name, versions
+from benchmarks.common import add_output_arguments, device_name, median_time as _median_time, output_path, source_commit, versions, write_rows
 from mjxrl import nets, program
 from mjxrl.algos import ddpg
 from mjxrl.algos.ddpg import noise
@@ -155,7 +153,7 @@ def _print(r: dict[str, Any]) -> None:
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON (rewritten after every row)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True, help="JSON file to write")
+    add_output_arguments(p)
     p.add_argument("--grad-steps", type=int, default=64, help="gradient steps per timed update")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--envs", default="8,64,256", help="env batches of the exploration rows")
@@ -163,6 +161,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--linesearch-steps", default="8,20", help="line-search bounds of the exploration rows (optax: 20)")
     p.add_argument("--plan-batches", default="0,1", help="envs planned per vmap (0: all) in the exploration rows")
     args = p.parse_args(argv)
+    args.out = output_path(args, "ddpg_throughput")
     base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(), "commit": source_commit(),
             "command": " ".join(["python -m benchmarks.ddpg_throughput"] + (sys.argv[1:] if argv is None else argv))}
     print(f"device: {base['device']}  cores: {os.cpu_count()}", flush=True)
@@ -171,7 +170,7 @@ def main(argv: list[str] | None = None) -> None:
     def add(row):
         rows.append(dict(base, **row))
         _print(rows[-1])
-        _write(args.out, rows)
+        write_rows(args.out, rows)
 
     for obs_size in (17, 60):
         add(update_row(obs_size, args.grad_steps, args.batch))

@@ -14,7 +14,6 @@ observations run without them (state only) unless ``--set pixels=true``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 
@@ -23,29 +22,23 @@ import dataclasses
 import jax
 import numpy as np
 
+from benchmarks.common import add_output_arguments, parse_env_sets, device_name, output_path, versions, write_rows
 import mjxrl
-from benchmarks.train_throughput import _write, device_name, versions
 from mjxrl import experts, rollout
-
-
-def _parse_override(kv: str) -> tuple[str, object]:
-    key, sep, value = kv.partition("=")
-    if not sep:
-        raise SystemExit(f"--set expects KEY=VALUE, got {kv!r}")
-    return key, json.loads(value.lower()) if value.lower() in ("true", "false") else json.loads(value) if value[:1].isdigit() else value
 
 
 def main(argv: list[str] | None = None) -> None:
     """Measure each expert's success rate, print a table, write JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True)
+    add_output_arguments(p)
     p.add_argument("--env-ids", default=",".join(experts.available()))
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+    p.add_argument("--set", action="append", default=[], metavar="[env.]KEY=VALUE",
                    help="env config override for every env, e.g. finger_contacts=true (repeatable)")
     args = p.parse_args(argv)
-    overrides = dict(_parse_override(kv) for kv in args.set)
+    args.out = output_path(args, "expert_success")
+    overrides = parse_env_sets(args.set)
     base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.expert_success"] + sys.argv[1:])}
     rows = []
     print(f"{'env':>18} {'episodes':>9} {'success':>8} {'max stage':>9} {'seconds':>8}")
@@ -54,7 +47,7 @@ def main(argv: list[str] | None = None) -> None:
         env_overrides = {**({"pixels": False} if "pixels" in fields else {}), **overrides}
         env = mjxrl.make(env_id, **env_overrides)
         t = time.perf_counter()
-        policy, key = experts.get(env_id, env), jax.random.PRNGKey(args.seed)
+        policy, key = experts.get(env), jax.random.PRNGKey(args.seed)
         *_, metrics = jax.device_get(jax.jit(lambda k: rollout.expert_episodes(env, policy, k, args.episodes))(key))
         rate = float(np.mean(metrics["success"][:, -1]))
         row = dict(base, env_id=env_id, impl=env.physics.impl, episodes=args.episodes, seed=args.seed,
@@ -67,7 +60,7 @@ def main(argv: list[str] | None = None) -> None:
             stage = f"{row['mean_max_stage']:.2f}"
         rows.append(row)
         print(f"{env_id:>18} {args.episodes:>9} {rate:>8.3f} {stage:>9} {row['seconds']:>8.1f}", flush=True)
-        _write(args.out, rows)
+        write_rows(args.out, rows)
     print(f"wrote {args.out}")
 
 

@@ -18,14 +18,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 import time
 
 import jax
 import numpy as np
 
-from benchmarks.train_throughput import device_name, versions
+from benchmarks.common import add_output_arguments, output_path, write_rows
 from mjxrl import config as config_lib
 from mjxrl import loops
 from mjxrl.algos import exploration as ae
@@ -115,8 +114,9 @@ def main(argv=None) -> int:
                    help="the paper's model and schedule (256-unit model, 25 batches per episode; demos: --demos)")
     p.add_argument("--demos", type=int, default=0, help="train and held-out demonstrations each (0: 200 / 50)")
     p.add_argument("--parts", default=",".join(PARTS), help=f"what to time, from {', '.join(PARTS)}")
-    p.add_argument("--out", default=None)
+    add_output_arguments(p)
     args = p.parse_args(argv)
+    args.out = output_path(args, "exploration_throughput")
     if args.seeds < 2:
         p.error("--seeds must be >= 2 (the pieces are timed vmapped over a seed axis)")
     base = ae.ExplorationConfig() if args.paper else QUICK
@@ -146,15 +146,8 @@ def _report(args, base, rows) -> None:
     print(f"\n{'variant':<40}" + "".join(f"{c:>14}" for c in labels))
     for r in rows:
         print(f"{r['variant']:<40}" + "".join(f"{r[c]:14.3f}" if c in r else f"{'-':>14}" for c in cols))
-    payload = {"device": device_name(), "versions": versions(), "env_id": args.env_id, "seeds": args.seeds,
-               "paper": args.paper, "config": config_lib.to_dict(base),
-               "num_envs": args.num_envs, "command": " ".join(["python -m benchmarks.exploration_throughput"] + sys.argv[1:]),
-               "rows": rows}
-    if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(payload, f, indent=1)
-    return 0
+    write_rows(args.out, rows, env_id=args.env_id, seeds=args.seeds, paper=args.paper, config=config_lib.to_dict(base),
+               num_envs=args.num_envs)
 
 
 if __name__ == "__main__":

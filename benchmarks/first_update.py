@@ -25,18 +25,23 @@ import sys
 import tempfile
 import time
 
+from benchmarks.common import add_output_arguments, add_set_arguments, output_path, write_rows
+
 
 def child(args: argparse.Namespace) -> None:
     """Build, compile and run the first chunk (``ours_ppo_rate``); print a JSON line with the timings."""
     t0 = float(os.environ["MJXRL_T0"])
     import jax
 
-    from benchmarks.train_throughput import PLAYGROUND_PPO, fit_batch, ours_ppo_rate, parse_overrides
+    from benchmarks.common import parse_sets
+    from benchmarks.presets import PLAYGROUND_PPO, fit_batch
+    from benchmarks.train_throughput import ours_ppo_rate
+    from mjxrl import config as config_lib
 
     t_call = time.time()
-    ppo = fit_batch(dict(PLAYGROUND_PPO), args.envs) | parse_overrides(args.set)
-    r = ours_ppo_rate(args.envs, ppo, chunks=1, env_over=parse_overrides(args.env_set),
-                      train_over=parse_overrides(args.train_set))
+    sets = parse_sets(args)
+    ppo = config_lib.replace(fit_batch(PLAYGROUND_PPO, args.envs), sets["learner"], what="ppo")
+    r = ours_ppo_rate(args.envs, ppo, chunks=1, env_over=sets["env"], train_over=sets["train"])
     print("RESULT " + json.dumps({"import_s": t_call - t0, "compile_s": r["compile_s"],
                                   "time_to_first_update_s": t_call - t0 + r["time_to_first_update_s"],
                                   "steady_steps_per_s": r["steps_per_s"], "device": str(jax.devices()[0])}), flush=True)
@@ -62,18 +67,16 @@ def launch(extra_env: dict[str, str], args: argparse.Namespace) -> dict:
 def main(argv: list[str] | None = None) -> None:
     """CLI: see the module docstring."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--out", default=None)
+    add_output_arguments(p)
     p.add_argument("--envs", type=int, default=2048)
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override")
-    p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE", help="CheetahRun config override")
-    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE", help="train config override")
+    add_set_arguments(p)
     p.add_argument("--variants", default="cold,warm,cold_autotune0")
     p.add_argument("--timeout", type=float, default=400)
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
         return child(args)
-    from benchmarks.train_throughput import versions
+    args.out = output_path(args, "first_update")
 
     cache = tempfile.mkdtemp(prefix="mjxrl-jax-cache-")
     base = {"JAX_COMPILATION_CACHE_DIR": cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
@@ -96,15 +99,12 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for name in args.variants.split(","):
         r = dict(variant=name, num_envs=args.envs, ppo_overrides=args.set, env_overrides=args.env_set,
-                 train_overrides=args.train_set, command=" ".join(sys.argv),
-                 versions=versions(), **launch(variants[name], args))
+                 train_overrides=args.train_set, **launch(variants[name], args))
         rows.append(r)
         print(f"{name:15s} first update {r.get('time_to_first_update_s', float('nan')):7.1f} s  compile "
               f"{r.get('compile_s', float('nan')):6.1f} s  import {r.get('import_s', float('nan')):5.1f} s  steady "
               f"{r.get('steady_steps_per_s', float('nan')):>10,.0f} steps/s  {r.get('error', '')[-300:]}", flush=True)
-        if args.out:
-            with open(args.out, "w") as f:
-                json.dump(rows, f, indent=1)
+        write_rows(args.out, rows)
 
 
 if __name__ == "__main__":

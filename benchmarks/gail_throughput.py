@@ -29,8 +29,8 @@ from typing import Any
 
 import jax
 
-from benchmarks.jaco_throughput import source_commit
-from benchmarks.train_throughput import _write, device_name, ours_ppo_rate, raw_step_runner, versions
+from benchmarks.common import add_output_arguments, device_name, output_path, source_commit, versions, write_rows
+from benchmarks.train_throughput import ours_ppo_rate, raw_step_runner
 from mjxrl.algos.gail import GAILConfig
 
 ENV_ID = "JacoLift"
@@ -73,13 +73,14 @@ def rollout_row(num_envs: int, steps: int, impl: str) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON (rewritten after every row)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True)
+    add_output_arguments(p)
     p.add_argument("--mode", choices=("cpu", "gpu"), default="cpu")
     p.add_argument("--envs", type=int, default=0, help="envs of every row (cpu 8, gpu 1024)")
     p.add_argument("--unroll", type=int, default=0, help="steps per sequence (cpu 10, gpu 50: the paper's K)")
     p.add_argument("--chunks", type=int, default=2, help="timed training chunks per row")
     p.add_argument("--variants", default="ppo_state,gail_state,gail_pixels,ppo_pixels_rollout")
     args = p.parse_args(argv)
+    args.out = output_path(args, "gail_throughput")
     gpu = args.mode == "gpu"
     impl = "jax" if gpu else "native"
     n = args.envs or (1024 if gpu else 8)
@@ -98,7 +99,7 @@ def main(argv: list[str] | None = None) -> None:
         if reference:
             row["vs_ppo_state"] = row["steps_per_s"] / reference
         rows.append(dict(base, **row))
-        _write(args.out, rows)
+        write_rows(args.out, rows)
         rel = f"  {row['vs_ppo_state']:.3f}x ppo_state" if "vs_ppo_state" in row else ""
         print(f"{variant:>20} {n:>5} envs  {row['steps_per_s']:>10,.0f} env steps/s{rel}  "
               f"compile {row['compile_s']:.0f}s", flush=True)

@@ -29,14 +29,16 @@ import glob
 import gzip
 import json
 import os
-import sys
 import time
 from typing import Any
 
 import jax
 
-from benchmarks.train_throughput import (PLAYGROUND_PPO, _block, _write, compiled_chunk, device_name, fit_batch,
-                                         parse_overrides, raw_step_runner, versions)
+from benchmarks.common import (add_output_arguments, add_set_arguments, block, device_name, output_path, parse_sets, versions,
+                               write_rows)
+from benchmarks.presets import PLAYGROUND_PPO, fit_batch
+from benchmarks.train_throughput import compiled_chunk, raw_step_runner
+from mjxrl import config as config_lib
 
 
 def _device_pids(events: list[dict]) -> dict[int, str]:
@@ -112,15 +114,15 @@ def profile_raw(loop: str, num_envs: int, steps: int, trace_dir: str, env_over: 
 def profile_ppo(loop: str, num_envs: int, ppo_over: dict[str, Any], trace_dir: str, env_over: dict[str, Any],
                 train_over: dict[str, Any], update_only: bool = False) -> dict[str, Any]:
     """One PPO iteration (rollout + update) of Playground's config, or its update alone."""
-    ppo_cfg = fit_batch(dict(PLAYGROUND_PPO), num_envs) | ppo_over
+    ppo_cfg = config_lib.replace(fit_batch(PLAYGROUND_PPO, num_envs), ppo_over, what="ppo")
     setup, state, chunk, compile_s = compiled_chunk(num_envs, ppo_cfg, env_over={**env_over, "solver_loop": loop},
                                                     train_over=train_over)
     if update_only:
-        return _profile_update(setup, _block(chunk(state))[0], trace_dir, dict(ppo_overrides=ppo_over, chunk_compile_s=compile_s))
-    box = [_block(chunk(state))[0]]
+        return _profile_update(setup, block(chunk(state))[0], trace_dir, dict(ppo_overrides=ppo_over, chunk_compile_s=compile_s))
+    box = [block(chunk(state))[0]]
 
     def once():
-        box[0] = _block(chunk(box[0]))[0]
+        box[0] = block(chunk(box[0]))[0]
 
     t = time.perf_counter()
     once()
@@ -133,15 +135,15 @@ def profile_ppo(loop: str, num_envs: int, ppo_over: dict[str, Any], trace_dir: s
 def _profile_update(setup, state, trace_dir: str, extra: dict[str, Any]) -> dict[str, Any]:
     from mjxrl import loops
 
-    batch = _block(jax.jit(lambda ts: loops.collect(setup, ts)[0])(state))
+    batch = block(jax.jit(lambda ts: loops.collect(setup, ts)[0])(state))
     t = time.perf_counter()
     update = jax.jit(lambda learner, b: setup.program.learner.update(learner, b, jax.random.PRNGKey(0))).lower(
         state.learner, batch).compile()
     compile_s = time.perf_counter() - t
-    _block(update(state.learner, batch))
+    block(update(state.learner, batch))
 
     def once():
-        _block(update(state.learner, batch))
+        block(update(state.learner, batch))
 
     t = time.perf_counter()
     once()
@@ -158,18 +160,18 @@ def _profile_update(setup, state, trace_dir: str, extra: dict[str, Any]) -> dict
 def main(argv: list[str] | None = None) -> None:
     """CLI: see the module docstring."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--out", required=True)
+    add_output_arguments(p)
     p.add_argument("--trace-dir", required=True)
     p.add_argument("--cases", default="raw:while,raw:scan,ppo:while")
     p.add_argument("--envs", type=int, default=2048)
     p.add_argument("--steps", type=int, default=30, help="raw env steps per traced call")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override")
-    p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE", help="CheetahRun config override")
-    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE", help="train config override")
+    add_set_arguments(p)
     p.add_argument("--top", type=int, default=12, help="heaviest ops listed per case")
     args = p.parse_args(argv)
-    env_over, train_over = parse_overrides(args.env_set), parse_overrides(args.train_set)
-    base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.gpu_profile"] + sys.argv[1:]),
+    args.out = output_path(args, "gpu_profile")
+    sets = parse_sets(args)
+    env_over, train_over = sets["env"], sets["train"]
+    base = {"device": device_name(), "versions": versions(),
             "num_envs": args.envs, "xla_flags": os.environ.get("XLA_FLAGS", ""), "env_overrides": env_over,
             "train_overrides": train_over}
     rows = []
@@ -181,11 +183,11 @@ def main(argv: list[str] | None = None) -> None:
         if kind == "raw":
             r = profile_raw(loop, args.envs, args.steps, trace_dir, env_over)
         elif kind in ("ppo", "update"):
-            r = profile_ppo(loop, args.envs, parse_overrides(args.set), trace_dir, env_over, train_over, kind == "update")
+            r = profile_ppo(loop, args.envs, sets["learner"], trace_dir, env_over, train_over, kind == "update")
         else:
             raise SystemExit(f"unknown case kind {kind!r} in {case!r}; valid: raw:<loop>, ppo:<loop>, update:<loop>")
         rows.append(dict(base, case=case, **r))
-        _write(args.out, rows)
+        write_rows(args.out, rows)
         top = r.get("top_ops", [{}])[0].get("name", r.get("error", "?"))[:40]
         print(f"{case:14s} {r['steps_per_s']:>12,.0f} {r.get('busy_fraction', 0):>6.2f} "
               f"{r.get('ops_per_env_step', r.get('device_ops', 0)):>9,.0f} {r.get('copies', 0):>7}  {top}", flush=True)

@@ -22,10 +22,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.common import add_output_arguments, device_name, output_path, source_commit, versions, write_rows
 import mjxrl
 import mjxrl.gym as mjxrl_gym
-from benchmarks.jaco_throughput import source_commit
-from benchmarks.train_throughput import _write, device_name, versions
 from mjxrl import wrappers
 
 
@@ -53,13 +52,14 @@ def _adapter_rate(envs: mjxrl_gym.VectorEnv, steps: int, actions: np.ndarray) ->
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True, help="JSON file to write")
+    add_output_arguments(p)
     p.add_argument("--env-ids", default="PointMassEasy,CheetahRun")
     p.add_argument("--envs", default="64,1024", help="batch sizes")
     p.add_argument("--step-budget", type=int, default=65536, help="env steps per side per round")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--impl", default="auto", help="physics backend (auto: native on a CPU)")
     args = p.parse_args(argv)
+    args.out = output_path(args, "gym_adapter")
     jax.config.update("jax_default_matmul_precision", "float32")
     command = " ".join(["python -m benchmarks.gym_adapter"] + (sys.argv[1:] if argv is None else argv))
     base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(),
@@ -81,7 +81,7 @@ def main(argv: list[str] | None = None) -> None:
                          "vecenv_steps_per_s": r, "adapter_steps_per_s": a, "ratio": a / r,
                          "vecenv_rounds": ref, "adapter_rounds": ada})
             print(f"{env_id:>14} {n:>6} {r:>14,.0f} {a:>12,.0f} {a / r:>6.2f}", flush=True)
-            _write(args.out, rows)
+            write_rows(args.out, rows)
     print(f"wrote {args.out}")
 
 

@@ -37,8 +37,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.common import add_output_arguments, block, device_name, output_path, start_states, versions, write_rows
 from benchmarks.native_throughput import measure
-from benchmarks.train_throughput import _block, _write, device_name, raw_step_runner, start_states, versions
+from benchmarks.train_throughput import raw_step_runner
 from mjxrl import native, render
 
 STATE_ONLY = {"pixels": False}
@@ -88,11 +89,11 @@ def sparse_render_runner(num_envs: int, steps: int, render_every: int, impl: str
     t = time.perf_counter()
     compiled = jax.jit(rollout).lower(state, key, frame).compile()
     compile_s = time.perf_counter() - t
-    carry = [_block(compiled(state, key, frame))]  # warm-up
+    carry = [block(compiled(state, key, frame))]  # warm-up
 
     def run() -> float:
         t = time.perf_counter()
-        carry[0] = _block(compiled(*carry[0]))
+        carry[0] = block(compiled(*carry[0]))
         return time.perf_counter() - t
 
     return run, compile_s
@@ -170,7 +171,7 @@ def _print(r: dict[str, Any]) -> None:
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON (rewritten after every row)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True, help="JSON file to write")
+    add_output_arguments(p)
     p.add_argument("--mode", choices=("cpu", "gpu"), default="cpu")
     p.add_argument("--env-ids", default="JacoLift,JacoStack")
     p.add_argument("--envs", default="", help="state-only env counts (cpu: 64,256; gpu: 4096)")
@@ -182,6 +183,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--render-every", type=int, default=4, help="control steps per frame of the sparse pixel side")
     p.add_argument("--no-reference", action="store_true", help="gpu: skip the native CPU reference")
     args = p.parse_args(argv)
+    args.out = output_path(args, "jaco_throughput")
     gpu = args.mode == "gpu"
     envs = [int(x) for x in (args.envs or ("4096" if gpu else "64,256")).split(",") if x]
     pixel_envs = [int(x) for x in (args.pixel_envs or ("4096" if gpu else "8")).split(",") if x]
@@ -196,7 +198,7 @@ def main(argv: list[str] | None = None) -> None:
     def add(row: dict[str, Any]) -> None:
         rows.append(dict(base, **row))
         _print(rows[-1])
-        _write(args.out, rows)
+        write_rows(args.out, rows)
 
     for env_id in [e for e in args.env_ids.split(",") if e]:
         for n in envs:

@@ -23,7 +23,8 @@ from typing import Any
 
 import jax
 
-from benchmarks.train_throughput import _write, device_name, raw_step_runner, versions
+from benchmarks.common import add_output_arguments, device_name, output_path, versions, write_rows
+from benchmarks.train_throughput import raw_step_runner
 
 
 def mjx_row(env_id: str, num_envs: int, steps: int) -> dict[str, Any]:
@@ -49,12 +50,13 @@ def native_reference(env_id: str, num_envs: int, steps: int) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True)
+    add_output_arguments(p)
     p.add_argument("--env-ids", default="HandReach,FetchReach,FetchPush,FetchPickAndPlace,FetchSlide")
     p.add_argument("--envs", default="4096,16384,256")
     p.add_argument("--steps", type=int, default=20, help="timed control steps per run")
     p.add_argument("--no-reference", action="store_true", help="skip the native CPU reference")
     args = p.parse_args(argv)
+    args.out = output_path(args, "mjx_throughput")
     base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(),
             "command": " ".join(["python -m benchmarks.mjx_throughput"] + sys.argv[1:])}
     print(f"device: {base['device']}")
@@ -69,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
             rows.append(row)
             ref = f"{row['reference_steps_per_s']:>11,.0f} {row['ratio']:>9.2f}x" if "ratio" in row else f"{'-':>11} {'-':>10}"
             print(f"{env_id:>18} {n:>6} {row['ours_steps_per_s']:>10,.0f} {row['ours_compile_s']:>7.0f}s {ref}", flush=True)
-            _write(args.out, rows)
+            write_rows(args.out, rows)
     print(f"wrote {args.out}")
 
 

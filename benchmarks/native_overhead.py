@@ -26,8 +26,9 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import batch as mj_batch
 
+from benchmarks.common import add_output_arguments, device_name, output_path, versions, write_rows
 import mjxrl
-from benchmarks.train_throughput import _write, device_name, raw_step_runner, versions
+from benchmarks.train_throughput import raw_step_runner
 from mjxrl import native
 
 
@@ -111,12 +112,13 @@ def empty_callback(num_envs: int, steps: int, rounds: int, sim: native.Simulator
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True, help="JSON file to write")
+    add_output_arguments(p)
     p.add_argument("--envs", default="256,1024,4096")
     p.add_argument("--steps", type=int, default=100, help="timed steps per round")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--threads", type=int, default=0, help="0: every available core")
     args = p.parse_args(argv)
+    args.out = output_path(args, "native_overhead")
     threads = args.threads or native.default_threads()
     sim = mjxrl.make("CheetahRun", impl="native", threads=threads).physics.sim
     base: dict[str, Any] = {"device": device_name(), "versions": versions(), "env_id": "CheetahRun", "threads": threads,
@@ -131,7 +133,7 @@ def main(argv: list[str] | None = None) -> None:
         rows.append(row)
         print(f"{n:>6} {row['step_ms']:>8.3f} {row['batch_step_ms']:>10.3f} {row['host_python_ms']:>8.3f} "
               f"{row['jax_side_ms']:>8.3f} {row['empty_callback_ms']:>8.3f}", flush=True)
-        _write(args.out, rows)
+        write_rows(args.out, rows)
     print(f"wrote {args.out}")
 
 

@@ -33,7 +33,8 @@ import numpy as np
 from mujoco import batch as mj_batch
 
 import mjxrl
-from benchmarks.train_throughput import _write, device_name, raw_step_runner, start_states, versions
+from benchmarks.common import add_output_arguments, device_name, output_path, start_states, versions, write_rows
+from benchmarks.train_throughput import raw_step_runner
 from mjxrl import native, physics
 
 
@@ -182,7 +183,7 @@ def _print_row(r: dict[str, Any]) -> None:
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True, help="JSON file to write")
+    add_output_arguments(p)
     p.add_argument("--envs", default="256,1024,4096")
     p.add_argument("--env-ids", default="CheetahRun", help="comma-separated env ids (e.g. FetchReach,FetchPush,FetchPickAndPlace,FetchSlide)")
     p.add_argument("--threads", type=int, default=0, help="0: every available core")
@@ -191,6 +192,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-jax", action="store_true", help="skip the MJX-JAX column")
     p.add_argument("--rounds", type=int, default=4, help="alternating timing rounds per row")
     args = p.parse_args(argv)
+    args.out = output_path(args, "native_throughput")
     base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.native_throughput"] + sys.argv[1:])}
     print(f"device: {base['device']}")
     print(f"{'env':>18} {'envs':>6} {'thr':>4} {'native':>11} {'bare':>11} {'ratio':>7} {'pers/bare':>9} {'vel/bare':>9} {'bare+vel':>11} {'ratio':>7} {'mjx-jax':>10} {'native/jax':>8}")
@@ -199,7 +201,7 @@ def main(argv: list[str] | None = None) -> None:
         for n in [int(x) for x in args.envs.split(",") if x]:
             rows.append(dict(base, **measure(n, args.steps, args.jax_steps, args.threads, not args.no_jax, args.rounds, env_id)))
             _print_row(rows[-1])
-            _write(args.out, rows)
+            write_rows(args.out, rows)
     print(f"wrote {args.out}")
 
 

@@ -37,8 +37,8 @@ import jax
 import mujoco
 import numpy as np
 
-from benchmarks.jaco_throughput import source_commit
-from benchmarks.train_throughput import _write, device_name, raw_step_runner, start_states, versions
+from benchmarks.common import add_output_arguments, device_name, output_path, source_commit, start_states, versions, write_rows
+from benchmarks.train_throughput import raw_step_runner
 from mjxrl import core, native, physics
 from mjxrl.render_reference import reference_frames
 
@@ -170,7 +170,7 @@ def _print(r: dict[str, Any]) -> None:
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON (rewritten after every row)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True, help="JSON file to write")
+    add_output_arguments(p)
     p.add_argument("--env-ids", default=",".join(CAMERAS))
     p.add_argument("--impl", default="native", choices=("native", "jax"), help="physics of our sides")
     p.add_argument("--envs", default="8,32", help="env counts")
@@ -179,6 +179,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-reference", action="store_true", help="skip bare MuJoCo (e.g. on a GPU machine without EGL)")
     p.add_argument("--no-returns", action="store_true", help="skip the random-action returns of both cheetah protocols")
     args = p.parse_args(argv)
+    args.out = output_path(args, "pixel_env_throughput")
     for env_id in args.env_ids.split(","):
         if env_id not in CAMERAS:
             raise SystemExit(f"unknown env {env_id!r}; valid: {', '.join(CAMERAS)}")
@@ -195,7 +196,7 @@ def main(argv: list[str] | None = None) -> None:
             rows.append(dict(base, **env_row(env_id, n, max(2, args.step_budget // n), args.impl, args.rounds,
                                              reference=not args.no_reference)))
             _print(rows[-1])
-            _write(args.out, rows)
+            write_rows(args.out, rows)
     print(f"wrote {args.out}")
 
 

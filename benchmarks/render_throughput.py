@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from benchmarks.train_throughput import _write, device_name, versions
+from benchmarks.common import add_output_arguments, device_name, output_path, versions, write_rows
 from mjxrl import core, render
 from mjxrl.render_reference import reference_frames, tabletop_model
 
@@ -145,7 +145,7 @@ def run(scenes: list[str], batches: list[int], size: int, mesh_configs: list[tup
                       f"frames/s  ref {row['reference_frames_per_s'] or 0:>8,.0f}  {ratio}  agree {agr}  "
                       f"compile {r['compile_s']:5.1f}s", flush=True)
                 if out:
-                    _write(out, rows)
+                    write_rows(out, rows)
     if grid and panels:
         save_grid(grid, panels)
     return rows
@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> None:
     """CLI: see the module docstring."""
     on_cpu = jax.default_backend() == "cpu"
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--out", required=True, help="JSON file to write")
+    add_output_arguments(p)
     p.add_argument("--scenes", default=",".join(SCENES))
     p.add_argument("--batch", default="1,16,64,256" if on_cpu else "256,1024,4096,16384")
     p.add_argument("--size", type=int, default=64, help="image height = width")
@@ -164,7 +164,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--chunk", type=int, default=0 if on_cpu else 4096, help="simulations per vmapped call (0: all)")
     p.add_argument("--no-reference", action="store_true", help="skip MuJoCo's renderer (no GL on this machine)")
     p.add_argument("--grid", default=None, help="PNG of ours beside MuJoCo's frames")
-    a = p.parse_args(argv)
+    args = a = p.parse_args(argv)
+    args.out = output_path(args, "render_throughput")
     scenes = [s for s in a.scenes.split(",") if s]
     for s in scenes:
         if s not in SCENES:

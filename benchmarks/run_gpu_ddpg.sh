@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
+# Kept for calls that expect its $OUT/gpu_*.json file names; the same run as a suite: bash benchmarks/device.sh gpu-ddpg
 # Latent DDPG on the GPU machine, one device call: DDPG update rates and trajectory-optimisation
 # action latency for batches of envs (benchmarks/ddpg_throughput.py), then the state-DDPG sanity
 # run on CheetahRun (experiments/latent_ddpg.py state: 500K env steps per seed, 5 seeds vmapped;

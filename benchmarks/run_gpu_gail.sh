@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
+# Kept for calls that expect its $OUT/gpu_*.json file names; the same run as a suite: bash benchmarks/device.sh gpu-gail
 # Reinforcement + imitation training rates on the GPU machine, one device call: PPO on state (the
 # reference), PPO + GAIL on state, the visuomotor GAIL learner on 64x64 pixels, and the pixel env's
 # random-action floor, all on JacoLift in MJX-JAX at 1024 envs (benchmarks/gail_throughput.py).

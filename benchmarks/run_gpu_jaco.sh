@@ -1,4 +1,5 @@
 #!/usr/bin/env bash
+# Kept for calls that expect its $OUT/gpu_*.json file names; the same run as a suite: bash benchmarks/device.sh gpu-jaco
 # Jaco tasks on the GPU machine, one device call: MJX-JAX state only at 4096 envs against native
 # MuJoCo on the machine's CPU cores, then JacoLift pixels (every step and every 4th step, with
 # physics only beside them); compile times in the rows (benchmarks/jaco_throughput.py).

@@ -22,29 +22,31 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
-import sys
+import dataclasses
 import time
 from typing import Any
 
 import jax
 
-from benchmarks.train_throughput import CPU_PPO, PLAYGROUND_PPO, _block, _write, device_name, versions
+from benchmarks.common import (add_output_arguments, add_set_arguments, block, device_name, output_path, parse_sets,
+                               versions, write_rows)
+from benchmarks.presets import as_dict, preset
 from mjxrl import loops
+from mjxrl.algos.ppo import PPOConfig
 
 
-def ppo_for(ppo_cfg: dict[str, Any], num_envs: int, unrolls: int) -> dict[str, Any]:
+def ppo_for(ppo_cfg: PPOConfig, num_envs: int, unrolls: int) -> PPOConfig:
     """``ppo_cfg`` with a batch of ``unrolls`` unrolls of ``num_envs`` envs (same minibatch count)."""
     seqs = num_envs * unrolls
-    if seqs % ppo_cfg["num_minibatches"]:
+    if seqs % ppo_cfg.num_minibatches:
         raise ValueError(
             f"{num_envs} envs x {unrolls} unrolls = {seqs} sequences do not split into "
-            f"{ppo_cfg['num_minibatches']} minibatches; change --per-device-envs, --unrolls or ppo num_minibatches"
+            f"{ppo_cfg.num_minibatches} minibatches; change --per-device-envs, --unrolls or ppo num_minibatches"
         )
-    return dict(ppo_cfg, batch_size=seqs // ppo_cfg["num_minibatches"])
+    return dataclasses.replace(ppo_cfg, batch_size=seqs // ppo_cfg.num_minibatches)
 
 
-def scaling_rate(num_devices: int, per_device_envs: int, ppo_cfg: dict[str, Any], unrolls: int, chunks: int,
+def scaling_rate(num_devices: int, per_device_envs: int, ppo_cfg: PPOConfig, unrolls: int, chunks: int,
                  iterations_per_chunk: int, impl: str) -> dict[str, Any]:
     """Steady-state training env steps/s on the first ``num_devices`` devices."""
     num_envs = per_device_envs * num_devices
@@ -52,17 +54,17 @@ def scaling_rate(num_devices: int, per_device_envs: int, ppo_cfg: dict[str, Any]
     cfg = loops.make_config(
         {"env_id": "CheetahRun", "num_envs": num_envs, "devices": num_devices, "impl": impl,
          "iterations_per_chunk": iterations_per_chunk, "total_steps": 10**12},
-        ppo_cfg,
+        as_dict(ppo_cfg),
     )
     setup = loops.build(cfg)
-    state = _block(loops.init_states(setup))
+    state = block(loops.init_states(setup))
     t = time.perf_counter()
     chunk = loops.compile_chunk(setup, 1, state).lower(state).compile()
     compile_s = time.perf_counter() - t
-    state, m = _block(chunk(state))  # warm-up
+    state, m = block(chunk(state))  # warm-up
     t = time.perf_counter()
     for _ in range(chunks):
-        state, m = _block(chunk(state))
+        state, m = block(chunk(state))
     run_s = time.perf_counter() - t
     steps = chunks * setup.iterations_per_chunk * setup.steps_per_iteration
     return {
@@ -74,14 +76,14 @@ def scaling_rate(num_devices: int, per_device_envs: int, ppo_cfg: dict[str, Any]
         "steps_per_iteration": setup.steps_per_iteration,
         "measured_steps": steps,
         "episode_return": float(m["episode_return"]),
-        "ppo_config": {k: list(v) if isinstance(v, tuple) else v for k, v in ppo_cfg.items()},
+        "ppo_config": as_dict(ppo_cfg),
     }
 
 
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure each device count, print a table, write JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True, help="JSON file to write (rewritten after every row)")
+    add_output_arguments(p)
     on_cpu = jax.devices()[0].platform == "cpu"
     p.add_argument("--devices", default="1,2,4,8", help="device counts to measure (those above jax.device_count() are skipped)")
     p.add_argument("--per-device-envs", type=int, default=64 if on_cpu else 2048, help="envs on each device")
@@ -91,15 +93,16 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--impl", default="jax", help="physics backend (jax: the one that shards)")
     p.add_argument("--cpu-config", action="store_true", default=None, help="mjxrl's CPU-sized PPO config")
     p.add_argument("--playground-config", dest="cpu_config", action="store_false", help="Playground's PPO config")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override (JSON value)")
+    add_set_arguments(p)
     args = p.parse_args(argv)
-    ppo_cfg = dict(CPU_PPO if (on_cpu if args.cpu_config is None else args.cpu_config) else PLAYGROUND_PPO)
-    for kv in args.set:
-        k, v = kv.split("=", 1)
-        ppo_cfg[k] = json.loads(v)
+    args.out = output_path(args, "scaling")
+    sets = parse_sets(args)
+    if sets["train"] or sets["env"]:
+        raise SystemExit("scaling takes ppo.* overrides only (its train and env configs are its measurement)")
+    ppo_cfg = preset(on_cpu if args.cpu_config is None else args.cpu_config, sets["learner"])
     counts = [n for n in (int(x) for x in args.devices.split(",") if x) if n <= jax.device_count()]
     base = {"device": device_name(), "device_count": jax.device_count(), "versions": versions(),
-            "command": " ".join(sys.argv), "impl": args.impl, "unrolls": args.unrolls}
+            "impl": args.impl, "unrolls": args.unrolls}
     print(f"device: {base['device']} x {jax.device_count()} | {args.per_device_envs} envs per device | counts {counts}")
     print(f"{'devices':>7} {'envs':>7} {'steps/s':>12} {'speedup':>8} {'efficiency':>10} {'compile s':>9}")
     rows: list[dict[str, Any]] = []
@@ -111,7 +114,7 @@ def main(argv: list[str] | None = None) -> None:
         eff = f"{r['speedup'] / n:10.2f}" if r["speedup"] is not None else f"{'-':>10}"
         speed = f"{r['speedup']:7.2f}x" if r["speedup"] is not None else f"{'-':>8}"
         print(f"{n:>7} {r['num_envs']:>7} {r['steps_per_s']:>12,.0f} {speed} {eff} {r['compile_s']:9.1f}", flush=True)
-        _write(args.out, rows)
+        write_rows(args.out, rows)
     print(f"wrote {args.out}")
 
 

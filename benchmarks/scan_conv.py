@@ -18,8 +18,7 @@ import time
 import jax
 import jax.numpy as jnp
 
-from benchmarks.jaco_throughput import source_commit
-from benchmarks.train_throughput import _write, device_name, versions
+from benchmarks.common import add_output_arguments, device_name, output_path, source_commit, versions, write_rows
 from mjxrl.algos.latent import models
 
 
@@ -36,9 +35,10 @@ def _median(f, p, rounds: int) -> float:
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True, help="JSON file to write")
+    add_output_arguments(p)
     p.add_argument("--rounds", type=int, default=3)
     args = p.parse_args(argv)
+    args.out = output_path(args, "scan_conv")
     jax.config.update("jax_default_matmul_precision", "float32")
     x = jax.random.uniform(jax.random.PRNGKey(0), (3, 64, 64, 64, 3))
     enc, dec = models.Encoder(), models.Decoder()
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> None:
         a, b = _median(alone, params, args.rounds), _median(scanned, params, args.rounds) / x.shape[0]
         rows.append({**base, "case": name, "alone_ms": 1e3 * a, "per_scan_step_ms": 1e3 * b, "ratio": b / a})
         print(f"{name:>18}: alone {1e3 * a:8.1f} ms  per scan step {1e3 * b:8.1f} ms  ({b / a:.1f}x)", flush=True)
-        _write(args.out, rows)
+        write_rows(args.out, rows)
     print(f"wrote {args.out}")
 
 

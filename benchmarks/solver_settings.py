@@ -25,8 +25,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from benchmarks.common import add_output_arguments, device_name, output_path, versions, write_rows
 import mjxrl
-from benchmarks.train_throughput import _write, device_name, versions
 
 
 def trajectory(env, keys, actions) -> tuple[np.ndarray, float]:
@@ -52,7 +52,7 @@ def _setting(text: str) -> tuple[int, int, str]:
 def main(argv: list[str] | None = None) -> None:
     """Measure every setting, print a table, write JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True)
+    add_output_arguments(p)
     p.add_argument("--env-id", default="HandReach")
     p.add_argument("--settings", default="100/50,20/50,20/10,10/10,5/5,3/3,2/2",
                    help="iterations/ls_iterations[:solver_loop] (loop: MJX side only); the first is the reference")
@@ -60,6 +60,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--mjx", action="store_true", help="also time MJX-JAX on the default device")
     args = p.parse_args(argv)
+    args.out = output_path(args, "solver_settings")
     pairs = [_setting(s) for s in args.settings.split(",")]
     base = {"device": device_name(), "versions": versions(), "env_id": args.env_id,
             "command": " ".join(["python -m benchmarks.solver_settings"] + sys.argv[1:])}
@@ -90,7 +91,7 @@ def main(argv: list[str] | None = None) -> None:
         rates = "".join(f"{row[k]:>10,.0f}" if k in row else f"{'-':>10}" for k in ("native_steps_per_s", "mjx_steps_per_s"))
         print(f"{it:>4}/{ls:<3}{':' + loop:<7} {row['median_dev']:>11.2e} {row['max_dev']:>9.2e} {str(row['finite']):>7} {rates}",
               flush=True)
-        _write(args.out, rows)
+        write_rows(args.out, rows)
     print(f"wrote {args.out}")
 
 

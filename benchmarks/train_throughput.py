@@ -11,129 +11,30 @@ PPO settings: on an accelerator both sides use Playground's own CheetahRun confi
 (2048 envs, unroll 30, batch 1024 x 32 minibatches, 16 epochs, policy 4x32, value
 5x256, discount 0.995, reward scaling 10). On a CPU that config needs ~1M env steps
 per update (minutes per update on 2 cores), so both sides use mjxrl's CPU-sized
-defaults (``--cpu-config``, see :data:`CPU_PPO`) at each env count.
+defaults (``--cpu-config``, see :data:`benchmarks.presets.CPU_PPO`) at each env count.
 
-Usage::
+Usage (the result goes to ``benchmarks/results/<device>/train_throughput[-<variant>].json``)::
 
-    python -m benchmarks.train_throughput --out benchmarks/results/cpu_train_throughput.json
-    python -m benchmarks.train_throughput --raw-envs 256,1024,4096,16384 --ppo-envs 2048 --out gpu.json
+    python -m benchmarks.train_throughput
+    python -m benchmarks.train_throughput --raw-envs 256,1024,4096,16384 --ppo-envs 2048 --variant wide
     # another env (no anchor exists): its training rate against its own raw-step rate
-    python -m benchmarks.train_throughput --env-id FetchPush --no-anchor --ppo-envs 2048 --raw-envs 2048 --out fp.json
+    python -m benchmarks.train_throughput --env-id FetchPush --no-anchor --ppo-envs 2048 --raw-envs 2048 --variant FetchPush
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import os
-import platform
-import sys
 import time
 from typing import Any
 
 import jax
 
+from benchmarks.common import (add_output_arguments, add_set_arguments, block, device_name, output_path, parse_sets,
+                               start_states, versions, write_rows)
+from benchmarks.presets import as_dict, fit_batch, preset, to_brax
 from mjxrl import loops
-from mjxrl.algos import ppo
-
-# Playground's CheetahRun Brax PPO config, in mjxrl's terms.
-PLAYGROUND_PPO = dict(
-    unroll_length=30,
-    batch_size=1024,
-    num_minibatches=32,
-    num_updates_per_batch=16,
-    learning_rate=1e-3,
-    entropy_cost=1e-2,
-    discounting=0.995,
-    gae_lambda=0.95,
-    reward_scaling=10.0,
-    clipping_epsilon=0.3,
-    max_grad_norm=0.0,
-    policy_hidden=(32, 32, 32, 32),
-    value_hidden=(256, 256, 256, 256, 256),
-    activation="swish",
-)
-# mjxrl's CPU-sized defaults (see ppo.PPOConfig), used for both sides on a CPU.
-CPU_PPO = {f.name: getattr(ppo.PPOConfig(), f.name) for f in dataclasses.fields(ppo.PPOConfig)}
-
-
-def to_brax(ppo_cfg: dict[str, Any], num_envs: int) -> dict[str, Any]:
-    """The same PPO hyperparameters as Brax ``ppo.train`` overrides."""
-    return dict(
-        num_envs=num_envs,
-        unroll_length=ppo_cfg["unroll_length"],
-        batch_size=ppo_cfg["batch_size"],
-        num_minibatches=ppo_cfg["num_minibatches"],
-        num_updates_per_batch=ppo_cfg["num_updates_per_batch"],
-        learning_rate=ppo_cfg["learning_rate"],
-        entropy_cost=ppo_cfg["entropy_cost"],
-        discounting=ppo_cfg["discounting"],
-        gae_lambda=ppo_cfg["gae_lambda"],
-        reward_scaling=ppo_cfg["reward_scaling"],
-        clipping_epsilon=ppo_cfg["clipping_epsilon"],
-        max_grad_norm=ppo_cfg["max_grad_norm"] or None,
-        normalize_observations=True,
-        policy_hidden_layer_sizes=tuple(ppo_cfg["policy_hidden"]),
-        value_hidden_layer_sizes=tuple(ppo_cfg["value_hidden"]),
-    )
-
-
-def parse_overrides(pairs: list[str]) -> dict[str, Any]:
-    """``KEY=VALUE`` config overrides: JSON values, or bare strings such as ``matmul_precision=high``."""
-    out: dict[str, Any] = {}
-    for kv in pairs:
-        k, v = kv.split("=", 1)
-        try:
-            out[k] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k] = v
-    return out
-
-
-def fit_batch(ppo_cfg: dict[str, Any], num_envs: int) -> dict[str, Any]:
-    """Grow ``batch_size`` so that each update holds a whole number of env batches.
-
-    Both PPO implementations need ``batch_size * num_minibatches`` to be a multiple of
-    ``num_envs``; the CPU config (512 sequences) is widened for 1024+ envs.
-    """
-    seqs = ppo_cfg["batch_size"] * ppo_cfg["num_minibatches"]
-    if seqs % num_envs == 0:
-        return ppo_cfg
-    per_mb = -(-num_envs // ppo_cfg["num_minibatches"])
-    return dict(ppo_cfg, batch_size=max(ppo_cfg["batch_size"], per_mb))
-
-
-def versions() -> dict[str, str]:
-    """Versions of everything that shapes the numbers."""
-    import importlib.metadata as md
-
-    out = {"python": platform.python_version()}
-    for name in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "brax", "flax", "optax", "playground", "mjxrl"):
-        try:
-            out[name] = md.version(name)
-        except md.PackageNotFoundError:
-            out[name] = "missing"
-    return out
-
-
-def device_name() -> str:
-    """The accelerator (or CPU) the numbers come from."""
-    d = jax.devices()[0]
-    if d.platform == "cpu":
-        return f"cpu ({os.cpu_count()} cores, {platform.processor() or platform.machine()})"
-    return f"{d.platform} {getattr(d, 'device_kind', '')}".strip()
-
-
-def _block(tree):
-    return jax.tree.map(lambda x: x.block_until_ready() if hasattr(x, "block_until_ready") else x, tree)
-
-
-def start_states(env, num_envs: int, seed: int = 0):
-    """The reset states every raw-step measurement starts from (keys as the anchor's)."""
-    _, k_reset = jax.random.split(jax.random.PRNGKey(seed))
-    return _block(jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, num_envs)))
-
+from mjxrl.algos.ppo import PPOConfig
 
 def raw_step_runner(num_envs: int, steps: int, impl: str = "jax", threads: int = 0, seed: int = 0, env_id: str = "CheetahRun",
                     env_over: dict[str, Any] | None = None):
@@ -161,11 +62,11 @@ def raw_step_runner(num_envs: int, steps: int, impl: str = "jax", threads: int =
     t = time.perf_counter()
     compiled = jax.jit(rollout).lower(state, key).compile()
     compile_s = time.perf_counter() - t
-    carry = [_block(compiled(state, key))]  # warm-up
+    carry = [block(compiled(state, key))]  # warm-up
 
     def run() -> float:
         t = time.perf_counter()
-        carry[0] = _block(compiled(*carry[0]))
+        carry[0] = block(compiled(*carry[0]))
         return time.perf_counter() - t
 
     return run, compile_s
@@ -179,42 +80,42 @@ def ours_raw_step_rate(num_envs: int, steps: int = 1000, seed: int = 0, impl: st
     return {"steps_per_s": num_envs * steps / run_s, "compile_s": compile_s, "run_s": run_s}
 
 
-def compiled_chunk(num_envs: int, ppo_cfg: dict[str, Any], iterations_per_chunk: int = 1, impl: str = "jax",
+def compiled_chunk(num_envs: int, ppo_cfg: PPOConfig, iterations_per_chunk: int = 1, impl: str = "jax",
                    env_over: dict[str, Any] | None = None, train_over: dict[str, Any] | None = None,
                    env_id: str = "CheetahRun"):
     """mjxrl's training chunk on ``env_id``, built and compiled: ``(setup, state, chunk, compile_s)``."""
     cfg = loops.make_config(
         {"env_id": env_id, "num_envs": num_envs, "iterations_per_chunk": iterations_per_chunk, "impl": impl,
          "total_steps": 10**12, **(train_over or {})},
-        ppo_cfg,
+        as_dict(ppo_cfg),
         env_over,
     )
     setup = loops.build(cfg)
-    state = _block(loops.init_states(setup))
+    state = block(loops.init_states(setup))
     t = time.perf_counter()
     chunk = jax.jit(loops.make_chunk_fn(setup), donate_argnums=0).lower(state).compile()
     return setup, state, chunk, time.perf_counter() - t
 
 
-def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, iterations_per_chunk: int = 1,
+def ours_ppo_rate(num_envs: int, ppo_cfg: PPOConfig, chunks: int = 3, iterations_per_chunk: int = 1,
                   impl: str = "jax", env_over: dict[str, Any] | None = None,
                   train_over: dict[str, Any] | None = None, env_id: str = "CheetahRun") -> dict[str, float]:
     """Steady-state env steps/s of mjxrl's training loop and time to the first update."""
     t_start = time.perf_counter()
     setup, state, chunk, compile_s = compiled_chunk(num_envs, ppo_cfg, iterations_per_chunk, impl, env_over, train_over,
                                                     env_id)
-    state, m = _block(chunk(state))
+    state, m = block(chunk(state))
     first_update_s = time.perf_counter() - t_start
     t = time.perf_counter()
     for _ in range(chunks):
-        state, m = _block(chunk(state))
+        state, m = block(chunk(state))
     run_s = time.perf_counter() - t
     steps = chunks * setup.iterations_per_chunk * setup.steps_per_iteration
     # where the time goes: the rollout alone (policy + env), the rest is the update
     rollout = jax.jit(lambda ts: loops.collect(setup, ts)[0].reward).lower(state).compile()
-    _block(rollout(state))
+    block(rollout(state))
     t = time.perf_counter()
-    _block(rollout(state))
+    block(rollout(state))
     rollout_s = time.perf_counter() - t
     iteration_s = run_s / (chunks * setup.iterations_per_chunk)
     return {
@@ -229,7 +130,7 @@ def ours_ppo_rate(num_envs: int, ppo_cfg: dict[str, Any], chunks: int = 3, itera
     }
 
 
-def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], anchor: bool, ppo_chunks: int,
+def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: PPOConfig, anchor: bool, ppo_chunks: int,
         anchor_evals: int, raw_steps: int, out: str | None = None, impl: str = "jax",
         anchor_precision: str = "default", env_over: dict[str, Any] | None = None,
         train_over: dict[str, Any] | None = None, env_id: str = "CheetahRun") -> list[dict[str, Any]]:
@@ -249,7 +150,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
     from mjxrl import physics
 
     impl = physics.resolve_impl(impl)
-    base = {"device": device_name(), "versions": versions(), "command": " ".join(sys.argv), "impl": impl, "env_id": env_id,
+    base = {"device": device_name(), "versions": versions(), "impl": impl, "env_id": env_id,
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "env_overrides": dict(env_over or {}), "train_overrides": dict(train_over or {})}
     if impl == "native":
@@ -262,7 +163,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
         rows.append(row)
         _print_row(row)
         if out:
-            _write(out, rows)
+            write_rows(out, rows)
 
     for n in ppo_envs:
         ppo_cfg = fit_batch(ppo_cfg, n)
@@ -270,7 +171,7 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
         print(f"  ours at {n} envs: {ours['steps_per_s']:,.0f} steps/s ({ours['measured_steps']:,} timed steps)", flush=True)
         ref = None
         if anchor:
-            per_update = ppo_cfg["batch_size"] * ppo_cfg["num_minibatches"] * ppo_cfg["unroll_length"]
+            per_update = ppo_cfg.batch_size * ppo_cfg.num_minibatches * ppo_cfg.unroll_length
             steps = per_update * (anchor_evals - 1) * 2
             # the anchor runs at JAX's default matmul precision, as Brax users get it (importing
             # mjxrl sets "highest" process-wide); --anchor-precision highest matches ours instead
@@ -288,21 +189,13 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: dict[str, Any], ancho
     return rows
 
 
-def _write(path: str, rows: list[dict[str, Any]]) -> None:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(rows, f, indent=2, default=str)
-    os.replace(tmp, path)
-
-
 def _row(base, kind, n, ours, ref, ppo_cfg=None) -> dict[str, Any]:
     row = dict(base, kind=kind, num_envs=n, ours_steps_per_s=ours["steps_per_s"], compile_s=ours["compile_s"], ours=ours)
     if ref is not None:
         row.update(anchor_steps_per_s=ref["steps_per_s"], ratio=ours["steps_per_s"] / ref["steps_per_s"],
                    anchor_compile_s=ref.get("compile_s"), anchor=ref)
     if ppo_cfg is not None:
-        row["ppo_config"] = {k: list(v) if isinstance(v, tuple) else v for k, v in ppo_cfg.items()}
+        row["ppo_config"] = as_dict(ppo_cfg)
     return row
 
 
@@ -315,7 +208,7 @@ def _print_row(r: dict[str, Any]) -> None:
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True, help="JSON file to write")
+    add_output_arguments(p)
     on_cpu = jax.devices()[0].platform == "cpu"
     p.add_argument("--raw-envs", default="64,256,1024" if on_cpu else "2048,256,1024,4096,16384,32768")
     p.add_argument("--ppo-envs", default="64,256,1024" if on_cpu else "2048")
@@ -331,22 +224,19 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--anchor-precision", default="default", choices=["default", "high", "highest"],
                    help="matmul precision of the anchor's process-wide default (Brax's own: default)")
     p.add_argument("--impl", default="jax", help="mjxrl physics backend for our side: jax | native | auto")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override (both sides)")
-    p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="CheetahRun config override, ours only (solver_loop=scan, ls_iterations=4, ...)")
-    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="mjxrl train config override, ours only (reset_pool=4, ...)")
+    # ppo.* applies to both sides; env.* (solver_loop, ls_iterations, ...) and train.* (reset_pool, ...) to ours only
+    add_set_arguments(p)
     args = p.parse_args(argv)
+    args.out = output_path(args, "train_throughput")
     cpu_config = on_cpu if args.cpu_config is None else args.cpu_config
-    ppo_cfg = dict(CPU_PPO if cpu_config else PLAYGROUND_PPO)
-    ppo_cfg.update(parse_overrides(args.set))
+    sets = parse_sets(args)
+    ppo_cfg = preset(cpu_config, sets["learner"])
     ints = lambda s: [int(x) for x in s.split(",") if x]  # noqa: E731
     print(f"device: {device_name()} | ppo config: {'cpu-sized' if cpu_config else 'playground'}")
     print(f"{'kind':10s} {'envs':>7}  {'ours steps/s':>12}  {'anchor':>12}  {'ratio':>7}")
     rows = run(ints(args.raw_envs), ints(args.ppo_envs), ppo_cfg, not args.no_anchor, args.ppo_chunks, args.anchor_evals,
-               args.raw_steps, args.out, args.impl, args.anchor_precision, parse_overrides(args.env_set),
-               parse_overrides(args.train_set), args.env_id)
-    _write(args.out, rows)
+               args.raw_steps, args.out, args.impl, args.anchor_precision, sets["env"], sets["train"], args.env_id)
+    write_rows(args.out, rows)
     print(f"wrote {args.out}")
 
 

@@ -11,30 +11,37 @@ intervals; the time reported is the first evaluation at or above ``--target``
   best of the configs we measured for it on this CPU), ``--anchor-evals`` evaluations
   over ``--anchor-steps`` env steps.
 
+Writes ``<out>/time_to_return/CheetahRun[-<variant>].json`` (every evaluation of every seed, the
+config, the provenance) and a PNG of the evaluation return against wall time beside it
+(``--out`` default: ``experiments/results/<device-tag>``).
+
 Usage::
 
-    python -m benchmarks.time_to_return --out benchmarks/results/cpu_time_to_300.json
-    # the GPU learning check (issue 8): Playground's config, 20M steps, 3 seeds, no early stop
-    python -m benchmarks.time_to_return --playground-config --num-envs 2048 --target 1e9 --max-steps 20000000 \
-        --eval-every 5 --seeds 0,1,2 --no-anchor --set matmul_precision=high --out gpu_learning_20m.json
-    # (on the device: STAGES=learning bash benchmarks/run_gpu_issue8.sh)
+    python -m experiments.time_to_return
+    # the GPU learning check: Playground's config, 20M steps, 3 seeds, no early stop (python -m benchmarks gpu-learning)
+    python -m experiments.time_to_return --playground-config --num-envs 2048 --target 1e9 --max-steps 20000000 \
+        --eval-every 5 --seeds 0,1,2 --no-anchor --set ppo.matmul_precision=high --variant 20m
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
+import pathlib
 import time
 from typing import Any
 
-import jax
 import numpy as np
 
-from benchmarks.train_throughput import CPU_PPO, PLAYGROUND_PPO, _write, device_name, fit_batch, parse_overrides, to_brax, versions
+from benchmarks.common import add_set_arguments, device_tag, parse_sets, source_commit, versions
+from benchmarks.presets import PPOConfig, as_dict, fit_batch, preset, to_brax
+from experiments import common
+from mjxrl import config as config_lib
 from mjxrl import loops
 
+RESULTS = pathlib.Path(__file__).resolve().parent / "results"
 
-def ours_time_to_return(target: float, num_envs: int, max_steps: int, eval_every: int, ppo_cfg: dict, impl: str,
+
+def ours_time_to_return(target: float, num_envs: int, max_steps: int, eval_every: int, ppo_cfg: PPOConfig, impl: str,
                         seed: int = 0, env_over: dict[str, Any] | None = None,
                         train_over: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train until the evaluation return reaches ``target`` (or ``max_steps``)."""
@@ -42,7 +49,7 @@ def ours_time_to_return(target: float, num_envs: int, max_steps: int, eval_every
     cfg = loops.make_config(
         {"env_id": "CheetahRun", "num_envs": num_envs, "total_steps": max_steps, "eval_envs": 32, "impl": impl,
          "eval_at_end": False, "seed": seed, **(train_over or {})},
-        ppo_cfg,
+        as_dict(ppo_cfg),
         env_over,
     )
     setup = loops.build(cfg)
@@ -70,7 +77,7 @@ def ours_time_to_return(target: float, num_envs: int, max_steps: int, eval_every
     return _summary(curve, target, setup.config.learner.__dict__ | {"num_envs": num_envs, "impl": setup.env.physics.impl})
 
 
-def anchor_time_to_return(target: float, num_envs: int, steps: int, evals: int, ppo_cfg: dict) -> dict[str, Any]:
+def anchor_time_to_return(target: float, num_envs: int, steps: int, evals: int, ppo_cfg: PPOConfig) -> dict[str, Any]:
     """Brax PPO on Playground CheetahRun; its evaluation curve."""
     from benchmarks import anchor
 
@@ -95,10 +102,27 @@ def _summary(curve, target, config) -> dict[str, Any]:
     }
 
 
+def write(out: pathlib.Path, name: str, payload: dict[str, Any]) -> pathlib.Path:
+    """``out/time_to_return/name.json`` and a PNG of every curve (eval return against wall time) beside it."""
+    folder = out / "time_to_return"
+    path = common.write_json(folder, name, payload)
+    curves = {f"ours seed {r['seed']}": r["curve"] for r in payload.get("ours_seeds", [])}
+    if not curves and "ours" in payload:
+        curves["ours"] = payload["ours"]["curve"]
+    if payload.get("anchor"):
+        curves["anchor"] = payload["anchor"]["curve"]
+    runs = {k: {"samples": [c[0] for c in v], "mean": [c[2] for c in v], "ci95": [0.0] * len(v)} for k, v in curves.items() if v}
+    if runs:
+        common.plot_curves(folder / f"{name}.png", f"CheetahRun: eval return ({name})", runs, xlabel="wall seconds",
+                           ylabel="eval return", ylim=None)
+    return path
+
+
 def main(argv: list[str] | None = None) -> None:
-    """CLI entry point: run both sides, print a table, write JSON."""
+    """CLI entry point: run both sides, print a table, write the JSON and the PNG."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", default=None, help="results folder (default experiments/results/<device-tag>)")
+    p.add_argument("--variant", default="", help="suffix of the result's name (what differs from the default run)")
     p.add_argument("--target", type=float, default=300.0)
     p.add_argument("--num-envs", type=int, default=256)
     p.add_argument("--max-steps", type=int, default=8_000_000, help="ours: give up after this many env steps")
@@ -110,40 +134,43 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seeds", default="0", help="ours: comma-separated seeds, one training run each")
     p.add_argument("--playground-config", action="store_true",
                    help="Playground's CheetahRun PPO config on both sides (the GPU comparison) instead of the CPU-sized one")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="PPO config override (both sides)")
-    p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE", help="CheetahRun config override, ours only")
-    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE",
-                   help="mjxrl train config override, ours only (reset_pool=4, ...)")
+    # ppo.* applies to both sides, env.* and train.* (reset_pool, ...) to ours only
+    add_set_arguments(p)
     args = p.parse_args(argv)
-    ppo_cfg = fit_batch(dict(PLAYGROUND_PPO if args.playground_config else CPU_PPO), args.num_envs) | parse_overrides(args.set)
-    base = {"device": device_name(), "versions": versions(), "num_envs": args.num_envs, "target": args.target,
-            "command": " ".join(["python -m benchmarks.time_to_return"] + sys.argv[1:]), "env_overrides": args.env_set,
-            "train_overrides": args.train_set}
+    out = pathlib.Path(args.out) if args.out else RESULTS / device_tag()
+    name = "CheetahRun" + (f"-{args.variant}" if args.variant else "")
+    sets = parse_sets(args)
+    ppo_cfg = config_lib.replace(fit_batch(preset(not args.playground_config), args.num_envs), sets["learner"], what="ppo")
+    base = {**common.meta("experiments.time_to_return", "time_to_return", "CheetahRun", len(args.seeds.split(",")),
+                          quick=False),
+            "commit": source_commit(), "versions": versions(), "num_envs": args.num_envs, "target": args.target,
+            "ppo_overrides": sets["learner"],
+            "env_overrides": sets["env"], "train_overrides": sets["train"]}
     print(f"device: {base['device']}")
     seeds = [int(x) for x in args.seeds.split(",")]
     runs = []
     for seed in seeds:
         runs.append(dict(ours_time_to_return(args.target, args.num_envs, args.max_steps, args.eval_every, ppo_cfg, args.impl,
-                                             seed, parse_overrides(args.env_set), parse_overrides(args.train_set)),
+                                             seed, sets["env"], sets["train"]),
                          seed=seed))
-        _write(args.out, [dict(base, kind="time_to_return", ours_seeds=runs)])
+        write(out, name, dict(base, kind="time_to_return", complete=False, ours_seeds=runs))
     ours = runs[0]
     row = dict(base, kind="time_to_return", impl=ours["config"]["impl"], ours=ours)
     if len(runs) > 1:
         finals = [r["final_eval_return"] for r in runs]
         row.update(ours_seeds=runs, ours_final_eval_mean=float(np.mean(finals)), ours_final_eval_min=float(np.min(finals)))
         print(f"ours over seeds {seeds}: final eval {', '.join(f'{f:.0f}' for f in finals)} (mean {np.mean(finals):.0f})")
-    _write(args.out, [row])
+    write(out, name, dict(row, complete=args.no_anchor))
     if not args.no_anchor:
         ref = anchor_time_to_return(args.target, args.num_envs, args.anchor_steps, args.anchor_evals, ppo_cfg)
         row.update(anchor=ref)
         if ours["time_to_target_s"] and ref["time_to_target_s"]:
             row["ratio"] = ref["time_to_target_s"] / ours["time_to_target_s"]
-    _write(args.out, [row])
+    path = write(out, name, dict(row, complete=True))
     fmt = lambda r: f"{r['time_to_target_s']:.0f}s" if r and r["time_to_target_s"] else "not reached"  # noqa: E731
     print(f"time to eval return {args.target:.0f}: ours {fmt(ours)}, anchor {fmt(row.get('anchor'))}"
           + (f", speed-up {row['ratio']:.2f}x" if "ratio" in row else ""))
-    print(f"wrote {args.out}")
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

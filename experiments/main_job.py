@@ -5,7 +5,11 @@ the numbers the README quotes: wall time, steady env steps/s, the return curve, 
 final deterministic evaluation. Run it from a fresh clone's venv so the install is the one
 a user gets::
 
-    python -m benchmarks.main_job --out benchmarks/results/cpu_main_job.json [--where "..."]
+    python -m experiments.main_job [--where "..."] [--variant seed1 -- --seed 1]
+
+Writes ``<out>/main_job/CheetahRun[-<variant>].json`` and a PNG of the return curve beside it
+(``--out`` default: ``experiments/results/<device-tag>``); arguments after the known ones go to
+``mjxrl train``.
 """
 
 from __future__ import annotations
@@ -21,6 +25,12 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
+
+from benchmarks.common import device_tag, source_commit, versions
+from experiments import common
+
+RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def summarise(run_dir: Path) -> dict:
@@ -47,10 +57,23 @@ def summarise(run_dir: Path) -> dict:
     }
 
 
+def write(out: Path, name: str, payload: dict[str, Any]) -> Path:
+    """``out/main_job/name.json`` and a PNG of its return curve beside it."""
+    folder = out / "main_job"
+    path = common.write_json(folder, name, payload)
+    curve = payload.get("curve") or []
+    if curve:
+        run = {"samples": [c[0] for c in curve], "mean": [c[1] for c in curve], "ci95": [0.0] * len(curve)}
+        common.plot_curves(folder / f"{name}.png", f"{payload['command']}: episode return", {"training": run},
+                           xlabel="env steps", ylabel="episode return", ylim=None)
+    return path
+
+
 def main(argv: list[str] | None = None) -> None:
     """CLI: see the module docstring."""
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--out", required=True, help="JSON file to write")
+    p.add_argument("--out", default=None, help="results folder (default experiments/results/<device-tag>)")
+    p.add_argument("--variant", default="", help="suffix of the result's name (what differs from the default run)")
     p.add_argument("--where", default="", help="where it ran (fresh clone of which commit, machine)")
     p.add_argument("--env-id", default="CheetahRun")
     args, extra = p.parse_known_args(argv)
@@ -60,12 +83,14 @@ def main(argv: list[str] | None = None) -> None:
     t = time.perf_counter()
     subprocess.run(cmd, check=True)
     wall = time.perf_counter() - t
-    row = {"command": " ".join(["mjxrl", "train", args.env_id, *extra]), "where": args.where,
-           "train_command_wall_s": round(wall, 1), **summarise(run_dir)}
-    Path(args.out).write_text(json.dumps(row, indent=1) + "\n")
+    row = {"experiment": "main_job", "task": args.env_id, "command": " ".join(["mjxrl", "train", args.env_id, *extra]),
+           "where": args.where, "commit": source_commit(), "device_tag": device_tag(), "versions": versions(),
+           "date": time.strftime("%Y-%m-%d %H:%M:%S"), "train_command_wall_s": round(wall, 1), **summarise(run_dir)}
+    out = Path(args.out) if args.out else RESULTS / device_tag()
+    path = write(out, args.env_id + (f"-{args.variant}" if args.variant else ""), row)
     print(f"{row['command']}: {wall:.0f} s, {row['steady_steps_per_s_median']:,.0f} env steps/s, return "
           f"{row['first_chunk_return']:.0f} -> {row['last_chunk_return']:.0f}, final eval "
-          f"{row['final_eval_return']:.0f} +- {row['final_eval_return_std']:.0f}; wrote {args.out}")
+          f"{row['final_eval_return']:.0f} +- {row['final_eval_return_std']:.0f}; wrote {path}")
 
 
 if __name__ == "__main__":
