@@ -82,9 +82,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from flax import struct
 
 from mjxrl import core, physics
+from mjxrl.envs import goal as goal_lib
 
 N_SUBSTEPS = 20
 MAX_POS_DELTA = 0.05
@@ -107,6 +107,23 @@ _GROUPS = {  # name: (contype, conaffinity)
 }
 # derived fields the env reads (native backend copies just these)
 FIELDS = ("xpos", "xquat", "site_xpos", "site_xmat", "cvel", "subtree_com")
+# the ``observation`` vector, in order: (name, size); the object's fields only on the object tasks
+OBSERVATION_FIELDS = (
+    ("grip", 3), ("object", 3), ("object_rel", 3), ("fingers", 2), ("object_rot", 3), ("object_velp", 3),
+    ("object_velr", 3), ("grip_velp", 3), ("finger_vel", 2),
+)
+_OBJECT_FIELDS = ("object", "object_rel", "object_rot", "object_velp", "object_velr")
+
+
+def observation_slices(has_object: bool) -> dict[str, slice]:
+    """Where each named field lies in the ``observation`` vector of a task with or without
+    an object (velocities are x dt, the object's linear one relative to the grip's)."""
+    slices, at = {}, 0
+    for name, size in OBSERVATION_FIELDS:
+        if has_object or name not in _OBJECT_FIELDS:
+            slices[name] = slice(at, at + size)
+            at += size
+    return slices
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,10 +140,17 @@ class FetchTaskSpec:
     obj_range: float
     target_range: float
     distance_threshold: float = 0.05
+    trivial_distance: float = 0.2  # demos whose goal starts this close are trivial (Hong et al., 2019)
 
     @property
     def has_object(self) -> bool:
+        """Whether the task moves an object (every task but Reach)."""
         return self.object_qpos is not None
+
+    @property
+    def kind(self) -> str:
+        """The task's model name (``reach``, ``push``, ``pick_and_place``, ``slide``)."""
+        return pathlib.Path(self.xml).stem
 
 
 TASKS = {
@@ -139,35 +163,20 @@ TASKS = {
         0.15, 0.15,
     ),
     "FetchSlide": FetchTaskSpec(
-        "slide.xml", (0.05, 0.48, 0.0), (1.7, 1.1, 0.41, 1.0, 0.0, 0.0, 0.0), True, -0.02, False, (0.4, 0.0, 0.0), 0.1, 0.3
+        "slide.xml", (0.05, 0.48, 0.0), (1.7, 1.1, 0.41, 1.0, 0.0, 0.0, 0.0), True, -0.02, False, (0.4, 0.0, 0.0), 0.1,
+        0.3, trivial_distance=0.1,
     ),
 }
-REWARD_TYPES = ("sparse", "dense")
+REWARD_TYPES = goal_lib.REWARD_TYPES
+FetchTask = goal_lib.GoalTask  # per-episode fields: the (3,) goal and the episode's start
 
 
 @dataclasses.dataclass(frozen=True)
-class FetchConfig(core.EnvConfig):
+class FetchConfig(goal_lib.GoalEnvConfig):
     """Fetch settings (task constants are fixed by the task id)."""
 
-    episode_length: int = 50
-    reward_type: str = "sparse"
     solver_iterations: int = 10
     ls_iterations: int = 10
-
-    def validate(self) -> None:
-        super().validate()
-        if self.reward_type not in REWARD_TYPES:
-            raise ValueError(f"unknown reward_type {self.reward_type!r}; valid: {', '.join(REWARD_TYPES)}")
-        if self.solver_iterations < 1 or self.ls_iterations < 1:
-            raise ValueError("solver_iterations and ls_iterations must be >= 1")
-
-
-@struct.dataclass
-class FetchTask:
-    """Per-episode task fields: the goal, and the start the episode was reset to."""
-
-    goal: jax.Array  # (3,)
-    start: core.EpisodeStart
 
 
 def assets_dir() -> pathlib.Path:
@@ -222,7 +231,7 @@ def build_spec(task: FetchTaskSpec, config: FetchConfig) -> mujoco.MjSpec:
         (spec.geom("floor0"), "table"),
     ]
     if task.has_object:
-        groups.append((spec.geom("object0"), "puck_base" if task.xml == "slide.xml" else "object"))
+        groups.append((spec.geom("object0"), "puck_base" if task.kind == "slide" else "object"))
     for geom, group in groups:
         geom.contype, geom.conaffinity = _GROUPS[group]
     # the fingers meet the table top as a plane: MJX's box-box contact puts the point on a
@@ -235,7 +244,7 @@ def build_spec(task: FetchTaskSpec, config: FetchConfig) -> mujoco.MjSpec:
         pos=[top[0], top[1], top[2] + table.size[2]], rgba=[0, 0, 0, 0], friction=table.friction, condim=table.condim,
     )
     plane.contype, plane.conaffinity = _GROUPS["table_top"]
-    if task.xml == "slide.xml":
+    if task.kind == "slide":
         _add_puck_striker(spec)
     spec.compiler.fusestatic = True  # jointless bodies (cameras, table, ...) deepen MJX's kinematic tree
     spec.option.iterations = config.solver_iterations
@@ -243,9 +252,10 @@ def build_spec(task: FetchTaskSpec, config: FetchConfig) -> mujoco.MjSpec:
     return spec
 
 
-def _settle(mj_model: mujoco.MjModel, task: FetchTaskSpec) -> dict[str, np.ndarray]:
+def _settle(mj_model: mujoco.MjModel, task: FetchTaskSpec) -> tuple[goal_lib.StartState, np.ndarray, np.ndarray]:
     """The reference's ``_env_setup`` on the host: initial joints, weld reset, gripper
-    moved to its start; returns the start state and the goal-sampling anchors."""
+    moved to its start; returns the start state and the goal-sampling anchors (the
+    gripper's start position, the settled object's height)."""
     data = mujoco.MjData(mj_model)
     if task.has_object:
         adr = mj_model.jnt_qposadr[mj_model.joint("object0:joint").id]
@@ -259,13 +269,8 @@ def _settle(mj_model: mujoco.MjModel, task: FetchTaskSpec) -> dict[str, np.ndarr
     data.mocap_quat[0] = ROT_INCREMENT
     for _ in range(10):
         mujoco.mj_step(mj_model, data, nstep=N_SUBSTEPS)
-    return {
-        "time": np.array(data.time),
-        "qpos": data.qpos.copy(),
-        "qvel": data.qvel.copy(),
-        "gripper_xpos": data.site("robot0:grip").xpos.copy(),
-        "height_offset": np.array(data.site("object0").xpos[2] if task.has_object else 0.0),
-    }
+    height = np.array(data.site("object0").xpos[2] if task.has_object else 0.0)
+    return goal_lib.capture_start(data), data.site("robot0:grip").xpos.copy(), height
 
 
 def mat2euler(mat: jax.Array) -> jax.Array:
@@ -278,15 +283,25 @@ def mat2euler(mat: jax.Array) -> jax.Array:
     return jnp.stack([x, y, z])
 
 
-class FetchEnv(core.Env):
-    """One Fetch v4 task on MJX or native MuJoCo (module docstring)."""
+class FetchEnv(goal_lib.GoalEnv):
+    """One Fetch v4 task on MJX or native MuJoCo (module docstring).
+
+    Attributes:
+      task: the task's constants.
+      observation_slices: where each named field lies in ``observation``
+        (:func:`observation_slices`).
+      initial_gripper_xpos, height_offset: the goal-sampling anchors.
+    """
 
     def __init__(self, env_id: str, config: FetchConfig):
         self.env_id = env_id
         self.task = TASKS[env_id]
         self.config = config
+        self.distance_threshold = self.task.distance_threshold
+        self.trivial_distance = self.task.trivial_distance
+        self.observation_slices = observation_slices(self.task.has_object)
         mj_model = build_spec(self.task, config).compile()
-        start = _settle(mj_model, self.task)
+        start, gripper_xpos, height_offset = _settle(mj_model, self.task)
         self.physics = physics.load(mj_model, n_substeps=N_SUBSTEPS, **config.physics_options(), fields=FIELDS)
         m = mj_model
         self._grip_site = m.site("robot0:grip").id
@@ -300,19 +315,18 @@ class FetchEnv(core.Env):
             self._obj_site = m.site("object0").id
             self._obj_root = int(m.body_rootid[m.site_bodyid[self._obj_site]])
             self._obj_qpos = int(m.jnt_qposadr[m.joint("object0:joint").id])
-        self.initial_time = jnp.asarray(start["time"], jnp.float32)
-        self.initial_qpos = jnp.asarray(start["qpos"], jnp.float32)
-        self.initial_qvel = jnp.asarray(start["qvel"], jnp.float32)
-        self.initial_gripper_xpos = jnp.asarray(start["gripper_xpos"], jnp.float32)
-        self.height_offset = jnp.asarray(start["height_offset"], jnp.float32)
+        self.set_start(start)
+        self.initial_gripper_xpos = jnp.asarray(gripper_xpos, jnp.float32)
+        self.height_offset = jnp.asarray(height_offset, jnp.float32)
 
     @property
     def action_size(self) -> int:
         return 4
 
     @property
-    def dt(self) -> float:
-        return self.physics.control_dt
+    def controlled_action_size(self) -> int:
+        """3 where the gripper is blocked (the grip command a[3] moves nothing), else 4."""
+        return 3 if self.task.block_gripper else 4
 
     # -- observation ----------------------------------------------------------------
 
@@ -326,7 +340,8 @@ class FetchEnv(core.Env):
         """The grip site (Reach) or the object site."""
         return data.site_xpos[self._obj_site if self.task.has_object else self._grip_site]
 
-    def _observation(self, data) -> jax.Array:
+    def observation(self, data) -> jax.Array:
+        """The reference's ``observation`` (module docstring; fields: ``observation_slices``)."""
         dt = self.dt
         grip = data.site_xpos[self._grip_site]
         grip_velp = self._site_velocity(data, self._grip_site, self._grip_root)[0] * dt
@@ -339,36 +354,14 @@ class FetchEnv(core.Env):
         velp, velr = self._site_velocity(data, self._obj_site, self._obj_root)
         return jnp.concatenate([grip, obj, obj - grip, fingers, rot, velp * dt - grip_velp, velr * dt, grip_velp, finger_vel])
 
-    def _obs(self, data, goal: jax.Array) -> core.Obs:
-        observation = self._observation(data)
-        achieved = self.achieved_goal(data)
-        # object-centric features (a GAIL discriminator's input): the goal relative to what must
-        # reach it, and on the object tasks the object relative to the gripper
+    def extra_obs(self, data, achieved: jax.Array, goal: jax.Array) -> core.Obs:
+        """``object``: object-centric features (a GAIL discriminator's input): the goal
+        relative to what must reach it, and on the object tasks the object relative to the
+        gripper."""
         offsets = [achieved - goal]
         if self.task.has_object:
             offsets.append(achieved - data.site_xpos[self._grip_site])
-        return {
-            "state": jnp.concatenate([observation, goal]),  # what a goal-conditioned policy sees
-            "observation": observation,
-            "achieved_goal": achieved,
-            "desired_goal": goal,
-            "object": jnp.concatenate(offsets),
-        }
-
-    def distance(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
-        """Euclidean goal distance."""
-        return jnp.linalg.norm(achieved - goal, axis=-1)
-
-    def compute_reward(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
-        """Sparse ``-(d > threshold)`` or dense ``-d``, as the reference's ``compute_reward``."""
-        d = self.distance(achieved, goal)
-        if self.config.reward_type == "sparse":
-            return -(d > self.task.distance_threshold).astype(jnp.float32)
-        return -d
-
-    def is_success(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
-        """``d < threshold`` as float32."""
-        return (self.distance(achieved, goal) < self.task.distance_threshold).astype(jnp.float32)
+        return {"object": jnp.concatenate(offsets)}
 
     # -- reset ----------------------------------------------------------------------
 
@@ -406,42 +399,15 @@ class FetchEnv(core.Env):
             qpos = qpos.at[self._obj_qpos : self._obj_qpos + 2].set(self._sample_object_xy(k_obj))
         return core.EpisodeStart(qpos=qpos, qvel=self.initial_qvel, goal=self._sample_goal(k_goal))
 
-    def reset_to(self, start: core.EpisodeStart, key: jax.Array) -> core.EnvState:
-        """Begin an episode at a recorded start (exact on every backend)."""
-        data = physics.reset_data(self.physics, start.qpos, start.qvel, time=self.initial_time)
-        return core.EnvState(
-            data=data,
-            obs=self._obs(data, start.goal),
-            reward=jnp.zeros(()),
-            terminated=jnp.zeros((), bool),
-            truncated=jnp.zeros((), bool),
-            t=jnp.zeros((), jnp.int32),
-            key=key,
-            task=FetchTask(goal=start.goal, start=start),
-            metrics={"success": self.is_success(self.achieved_goal(data), start.goal)},
-        )
-
-    def _reset(self, key: jax.Array) -> core.EnvState:
-        key, sub = jax.random.split(key)
-        return self.reset_to(self.sample_start(sub), key)
-
     # -- step -----------------------------------------------------------------------
 
-    def _step(self, state: core.EnvState, action: jax.Array) -> core.EnvState:
-        data = state.data
+    def advance(self, data, action: jax.Array):
+        """Mocap motion and grip command of one control step (module docstring)."""
         ctrl = data.qpos[self._act_qpos] + action[3] if self.physics.mj_model.nu else jnp.zeros(0)
         mocap_pos = (data.xpos[self._gripper_body] + MAX_POS_DELTA * action[:3])[None]
         mocap_quat = (data.xquat[self._gripper_body] + jnp.asarray(ROT_INCREMENT))[None]
         pin = (self._fingers_qpos, jnp.zeros(2)) if self.task.block_gripper else None  # fingers held shut
-        data = physics.step(self.physics, data, ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat, pin_qpos=pin)
-        goal = state.task.goal
-        achieved = self.achieved_goal(data)
-        return state.replace(
-            data=data,
-            obs=self._obs(data, goal),
-            reward=self.compute_reward(achieved, goal),
-            metrics={"success": self.is_success(achieved, goal)},
-        )
+        return physics.step(self.physics, data, ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat, pin_qpos=pin)
 
 
 def _factory(env_id: str):

@@ -62,7 +62,7 @@ import numpy as np
 from flax import struct
 
 from mjxrl import core, physics, render
-from mjxrl.envs import jaco
+from mjxrl.envs import jaco, jaco_kinematics
 
 MODEL_XML = pathlib.Path(__file__).with_name("peg_insertion.xml")
 TUBE_HALF, TUBE_HEIGHT = 0.02, 0.08
@@ -395,15 +395,11 @@ def _string_length(env: PegInsertion, data) -> jax.Array:
 
 
 def _kinematics(m: mujoco.MjModel):
-    from mjxrl import experts
-
-    return experts.jaco_kinematics(m)
+    return jaco_kinematics.jaco_kinematics(m)
 
 
 def _anchor_pose(kin, arm: jax.Array) -> tuple[jax.Array, jax.Array]:
-    from mjxrl import experts
-
-    pos, mat, _ = experts.jaco_forward(kin, arm)
+    pos, mat, _ = jaco_kinematics.jaco_forward(kin, arm)
     return pos, mat
 
 

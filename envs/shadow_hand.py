@@ -33,7 +33,7 @@ reward                     sparse ``-(d > 0.01)`` or dense ``-d``, ``d`` = norm 
 episode                    50 steps, truncated only
 =========================  ==================================================================
 
-Expert (``mjxrl.experts.hand_reach``): success 0.910 over 1000 episodes (native, seed 0;
+Expert (``mjxrl.envs.shadow_hand_expert``): success 0.910 over 1000 episodes (native, seed 0;
 ``benchmarks/results/cpu_expert_success_hand.json``); 0.593 with ``finger_contacts=True``.
 Parity with the reference: ``tests/test_hand_oracle.py``; native vs MJX-JAX: joints
 5.5e-6 rad after one step, 2.8e-5 after ten (``tests/test_shadow_hand.py``).
@@ -50,7 +50,7 @@ Deviations from the reference model (the same model on every backend):
     model steps bit-identically to the reference XML in MuJoCo 4.0.1 (and 4.0.1 matches
     3.3.7 to 1e-15), joints within 3e-5 rad of the oracle (median); it compiles in 24 s
     instead of 16 s on a 2-core CPU and steps ~20% slower. The expert reaches 0.91
-    without contacts, 0.59 with them (``mjxrl.experts.hand_reach``).
+    without contacts, 0.59 with them (``mjxrl.envs.shadow_hand_expert``).
   * Sensors are deleted (the 24 joint-position sensors duplicate qpos; the 5 touch
     sensors need contacts). Observations never read them.
   * Static bodies are fused into the world (``compiler.fusestatic``): the forearm mount
@@ -81,10 +81,10 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from flax import struct
 
 from mjxrl import core, physics
 from mjxrl.envs import fetch
+from mjxrl.envs import goal as goal_lib
 
 N_SUBSTEPS = 20
 DISTANCE_THRESHOLD = 0.01
@@ -121,35 +121,43 @@ DEFAULT_INITIAL_QPOS = {  # reach.py, v3
     "robot0:THJ1": -0.0015229223564485414,
     "robot0:THJ0": -0.7894883021600622,
 }
-REWARD_TYPES = fetch.REWARD_TYPES
+REWARD_TYPES = goal_lib.REWARD_TYPES
 FIELDS = ("site_xpos",)  # derived fields the env reads (native backend copies just these)
+N_JOINTS = 24
+# the ``observation`` vector: joint positions, joint velocities, fingertip positions
+OBSERVATION_SLICES = {"qpos": slice(0, N_JOINTS), "qvel": slice(N_JOINTS, 2 * N_JOINTS),
+                      "tips": slice(2 * N_JOINTS, 2 * N_JOINTS + 3 * len(FINGERTIPS))}
+# Hong et al. (2019) start their exploration collectors on HandReach with random actions
+EXPLORATION_WARMUP = 30_000
 
 
 @dataclasses.dataclass(frozen=True)
-class HandReachConfig(core.EnvConfig):
+class HandReachConfig(goal_lib.GoalEnvConfig):
     """HandReach settings."""
 
-    episode_length: int = 50
-    reward_type: str = "sparse"
     relative_control: bool = False
     finger_contacts: bool = False
     solver_iterations: int = 20
     ls_iterations: int = 10
 
-    def validate(self) -> None:
-        super().validate()
-        if self.reward_type not in REWARD_TYPES:
-            raise ValueError(f"unknown reward_type {self.reward_type!r}; valid: {', '.join(REWARD_TYPES)}")
-        if self.solver_iterations < 1 or self.ls_iterations < 1:
-            raise ValueError("solver_iterations and ls_iterations must be >= 1")
+
+HandTask = goal_lib.GoalTask  # per-episode fields: the (15,) goal and the episode's start
 
 
-@struct.dataclass
-class HandTask:
-    """Per-episode task fields: the 15-d goal and the start the episode was reset to."""
+@dataclasses.dataclass(frozen=True)
+class ActuatorLayout:
+    """Where the actuators act, for code that maps targets to actions (the expert).
 
-    goal: jax.Array  # (15,)
-    start: core.EpisodeStart
+    ``qpos[act_qpos]`` is each actuator's joint; under relative control the actuators at
+    ``coupled_act`` (the J1 of the coupled fingers) also count ``qpos[coupled_j0]``."""
+
+    act_qpos: np.ndarray  # (20,)
+    coupled_act: np.ndarray  # (4,)
+    coupled_j0: np.ndarray  # (4,)
+
+    def centre(self, qpos: jax.Array) -> jax.Array:
+        """Relative control's centre of each actuator's range at joint positions ``qpos``."""
+        return qpos[self.act_qpos].at[self.coupled_act].add(qpos[self.coupled_j0])
 
 
 def assets_dir():
@@ -174,31 +182,36 @@ def build_spec(config: HandReachConfig) -> mujoco.MjSpec:
     return spec
 
 
-def _initial_state(mj_model: mujoco.MjModel) -> dict[str, np.ndarray]:
+def _initial_state(mj_model: mujoco.MjModel) -> tuple[goal_lib.StartState, np.ndarray, np.ndarray]:
     """The reference's ``_env_setup`` on the host: initial joints, forward; returns the
     start state and the goal-sampling anchors (initial tips, palm position)."""
     data = mujoco.MjData(mj_model)
     for name, value in DEFAULT_INITIAL_QPOS.items():
         data.qpos[mj_model.jnt_qposadr[mj_model.joint(name).id]] = value
     mujoco.mj_forward(mj_model, data)
-    return {
-        "time": np.array(data.time),
-        "qpos": data.qpos.copy(),
-        "qvel": data.qvel.copy(),
-        "initial_goal": np.concatenate([data.site(s).xpos for s in FINGERTIPS]),
-        "palm_xpos": data.body("robot0:palm").xpos.copy(),
-    }
+    tips = np.concatenate([data.site(s).xpos for s in FINGERTIPS])
+    return goal_lib.capture_start(data), tips, data.body("robot0:palm").xpos.copy()
 
 
-class HandReachEnv(core.Env):
-    """HandReach v3 on MJX or native MuJoCo (module docstring)."""
+class HandReachEnv(goal_lib.GoalEnv):
+    """HandReach v3 on MJX or native MuJoCo (module docstring).
+
+    Attributes:
+      observation_slices: where each named field lies in ``observation``.
+      actuators: where the actuators act (:class:`ActuatorLayout`).
+      ctrl_low, ctrl_high, ctrl_centre, ctrl_half_range: the actuators' control ranges.
+      initial_goal, palm_xpos: the goal-sampling anchors (the initial tips, the palm).
+    """
 
     env_id = "HandReach"
+    distance_threshold = DISTANCE_THRESHOLD
+    exploration_warmup = EXPLORATION_WARMUP
+    observation_slices = OBSERVATION_SLICES
 
     def __init__(self, config: HandReachConfig):
         self.config = config
         mj_model = build_spec(config).compile()
-        start = _initial_state(mj_model)
+        start, initial_goal, palm_xpos = _initial_state(mj_model)
         self.physics = physics.load(mj_model, n_substeps=N_SUBSTEPS, **config.physics_options(), fields=FIELDS)
         m = mj_model
         self._tips = np.array([m.site(s).id for s in FINGERTIPS])
@@ -206,15 +219,15 @@ class HandReachEnv(core.Env):
         self.ctrl_low, self.ctrl_high = jnp.asarray(lo, jnp.float32), jnp.asarray(hi, jnp.float32)
         self.ctrl_centre = jnp.asarray((lo + hi) / 2.0, jnp.float32)
         self.ctrl_half_range = jnp.asarray((hi - lo) / 2.0, jnp.float32)
-        self._act_qpos = np.array([m.jnt_qposadr[m.actuator_trnid[i, 0]] for i in range(m.nu)])
         # relative control: the J1 actuators of the coupled fingers also count their J0
-        self._coupled_act = np.array([m.actuator(f"robot0:A_{f}J1").id for f in COUPLED_FINGERS])
-        self._coupled_j0 = np.array([m.jnt_qposadr[m.joint(f"robot0:{f}J0").id] for f in COUPLED_FINGERS])
-        self.initial_time = jnp.asarray(start["time"], jnp.float32)
-        self.initial_qpos = jnp.asarray(start["qpos"], jnp.float32)
-        self.initial_qvel = jnp.asarray(start["qvel"], jnp.float32)
-        self.initial_goal = jnp.asarray(start["initial_goal"], jnp.float32)
-        self.palm_xpos = jnp.asarray(start["palm_xpos"], jnp.float32)
+        self.actuators = ActuatorLayout(
+            act_qpos=np.array([m.jnt_qposadr[m.actuator_trnid[i, 0]] for i in range(m.nu)]),
+            coupled_act=np.array([m.actuator(f"robot0:A_{f}J1").id for f in COUPLED_FINGERS]),
+            coupled_j0=np.array([m.jnt_qposadr[m.joint(f"robot0:{f}J0").id] for f in COUPLED_FINGERS]),
+        )
+        self.set_start(start)
+        self.initial_goal = jnp.asarray(initial_goal, jnp.float32)
+        self.palm_xpos = jnp.asarray(palm_xpos, jnp.float32)
 
     @property
     def action_size(self) -> int:
@@ -226,30 +239,9 @@ class HandReachEnv(core.Env):
         """The five fingertip positions, (15,)."""
         return data.site_xpos[self._tips].reshape(-1)
 
-    def _obs(self, data, goal: jax.Array) -> core.Obs:
-        achieved = self.achieved_goal(data)
-        observation = jnp.concatenate([data.qpos, data.qvel, achieved])
-        return {
-            "state": jnp.concatenate([observation, goal]),  # what a goal-conditioned policy sees
-            "observation": observation,
-            "achieved_goal": achieved,
-            "desired_goal": goal,
-        }
-
-    def distance(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
-        """Norm of the whole 15-d difference (not per fingertip)."""
-        return jnp.linalg.norm(achieved - goal, axis=-1)
-
-    def compute_reward(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
-        """Sparse ``-(d > 0.01)`` or dense ``-d``."""
-        d = self.distance(achieved, goal)
-        if self.config.reward_type == "sparse":
-            return -(d > DISTANCE_THRESHOLD).astype(jnp.float32)
-        return -d
-
-    def is_success(self, achieved: jax.Array, goal: jax.Array) -> jax.Array:
-        """``d < 0.01`` as float32."""
-        return (self.distance(achieved, goal) < DISTANCE_THRESHOLD).astype(jnp.float32)
+    def observation(self, data) -> jax.Array:
+        """Joint positions and velocities, then the fingertips (``observation_slices``)."""
+        return jnp.concatenate([data.qpos, data.qvel, self.achieved_goal(data)])
 
     # -- reset ----------------------------------------------------------------------
 
@@ -269,45 +261,19 @@ class HandReachEnv(core.Env):
         """A fresh episode start: the fixed initial state and a sampled goal."""
         return core.EpisodeStart(qpos=self.initial_qpos, qvel=self.initial_qvel, goal=self.sample_goal(key))
 
-    def reset_to(self, start: core.EpisodeStart, key: jax.Array) -> core.EnvState:
-        """Begin an episode at a recorded start (exact on every backend)."""
-        data = physics.reset_data(self.physics, start.qpos, start.qvel, time=self.initial_time)
-        return core.EnvState(
-            data=data,
-            obs=self._obs(data, start.goal),
-            reward=jnp.zeros(()),
-            terminated=jnp.zeros((), bool),
-            truncated=jnp.zeros((), bool),
-            t=jnp.zeros((), jnp.int32),
-            key=key,
-            task=HandTask(goal=start.goal, start=start),
-            metrics={"success": self.is_success(self.achieved_goal(data), start.goal)},
-        )
-
-    def _reset(self, key: jax.Array) -> core.EnvState:
-        key, sub = jax.random.split(key)
-        return self.reset_to(self.sample_start(sub), key)
-
     # -- step -----------------------------------------------------------------------
 
     def ctrl(self, qpos: jax.Array, action: jax.Array) -> jax.Array:
         """Actuator targets of an action (absolute or relative, clipped to the range)."""
         if self.config.relative_control:
-            centre = qpos[self._act_qpos].at[self._coupled_act].add(qpos[self._coupled_j0])
+            centre = self.actuators.centre(qpos)
         else:
             centre = self.ctrl_centre
         return jnp.clip(centre + action * self.ctrl_half_range, self.ctrl_low, self.ctrl_high)
 
-    def _step(self, state: core.EnvState, action: jax.Array) -> core.EnvState:
-        data = physics.step(self.physics, state.data, self.ctrl(state.data.qpos, action))
-        goal = state.task.goal
-        achieved = self.achieved_goal(data)
-        return state.replace(
-            data=data,
-            obs=self._obs(data, goal),
-            reward=self.compute_reward(achieved, goal),
-            metrics={"success": self.is_success(achieved, goal)},
-        )
+    def advance(self, data, action: jax.Array):
+        """Actuator targets held for one control step."""
+        return physics.step(self.physics, data, self.ctrl(data.qpos, action))
 
 
 core.register("HandReach", HandReachEnv, HandReachConfig)

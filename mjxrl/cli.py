@@ -235,7 +235,7 @@ def _cmd_demos(args) -> int:
     t = time.perf_counter()
     print(f"collecting {episodes:,} {args.env_id} demos (filter trivial: {args.filter_trivial}, expert noise {noise}, "
           f"keep failures: {keep_failures}, impl {env.physics.impl})")
-    data, counts = demos.collect(env, args.env_id, episodes, filter_trivial=args.filter_trivial, seed=args.seed,
+    data, counts = demos.collect(env, episodes, filter_trivial=args.filter_trivial, seed=args.seed,
                                  batch=args.batch, expert_noise=noise, keep_failures=keep_failures)
     demos.save(data, out)
     print(f"kept {counts['kept']:,}/{counts['total']:,} episodes ({int(data.success.sum()):,} successful; expert success "

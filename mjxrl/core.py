@@ -20,6 +20,7 @@ from mjxrl import config as config_lib
 from mjxrl import physics
 
 Obs = dict[str, jax.Array]
+Policy = Callable[[Obs, jax.Array], jax.Array]  # (observation, key) -> action: a scripted expert
 
 
 @struct.dataclass
@@ -76,6 +77,23 @@ class EnvState:
         """The episode ended at this step (terminated or truncated)."""
         return self.terminated | self.truncated
 
+    @classmethod
+    def initial(cls, data: Any, obs: Obs, key: jax.Array, *, task: Any = None,
+                metrics: dict[str, jax.Array] | None = None) -> "EnvState":
+        """The state an episode starts in: no reward yet, neither terminated nor truncated, the
+        clock at 0 (what every env's reset returns, so the start's dtypes agree across envs).
+
+        Args:
+          data: physics data at the start.
+          obs: the start's observation.
+          key: PRNG key for the episode's randomness.
+          task: the task's typed per-episode fields.
+          metrics: the per-step metrics at the start (the same keys ``step`` reports).
+        """
+        return cls(data=data, obs=obs, reward=jnp.zeros(()), terminated=jnp.zeros((), bool),
+                   truncated=jnp.zeros((), bool), t=jnp.zeros((), jnp.int32), key=key, task=task,
+                   metrics={} if metrics is None else metrics)
+
 
 @struct.dataclass
 class EpisodeStart:
@@ -118,8 +136,16 @@ class Env(abc.ABC):
 
     Subclasses implement :meth:`_reset` and :meth:`_step`; the base adds the episode
     clock and truncation so every task truncates the same way.
+
+    Attributes:
+      env_id: the registered id the env was made as (set by :func:`make`; families of
+        several tasks also set it themselves). Task facts are read from the env, so code
+        outside ``envs/`` takes the env alone and never branches on this string.
+      config: the env's validated config.
+      physics: the physics backend the env steps.
     """
 
+    env_id: str
     config: EnvConfig
     physics: physics.Physics
 
@@ -196,4 +222,6 @@ def make(env_id: str, **overrides: Any) -> Env:
     """Build a registered env; unknown ids or override keys raise ``ValueError``."""
     cfg = env_config(env_id, **overrides)
     factory, _ = _REGISTRY[env_id]
-    return factory(cfg)
+    env = factory(cfg)
+    env.env_id = env_id
+    return env

@@ -12,9 +12,9 @@ The start's leaves are stored flat under their pytree paths (``qpos``,
 array shapes, checked on load.
 
 Trivial episodes are filtered as in the adversarial-exploration paper (Hong et al.,
-2019): an episode is trivial when its goal starts within ``TRIVIAL_DISTANCE`` of the
-achieved goal (gripper for Reach, object otherwise); only successful episodes are kept
-in either case.
+2019): an episode is trivial when its goal starts within the env's ``trivial_distance``
+of the achieved goal (gripper for Reach, object otherwise; envs without one, e.g.
+HandReach, have no trivial episodes); only successful episodes are kept in either case.
 """
 
 from __future__ import annotations
@@ -34,9 +34,6 @@ import numpy as np
 from mjxrl import core, experts, files, progress, rollout
 
 FORMAT_VERSION = 1
-# initial goal distance below which an episode is trivial (achieved goal: gripper for
-# Reach, the object for the object tasks); HandReach has no trivial-episode filter
-TRIVIAL_DISTANCE = {"FetchReach": 0.2, "FetchPush": 0.2, "FetchPickAndPlace": 0.2, "FetchSlide": 0.1}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,17 +155,17 @@ def flatten_start(start) -> dict[str, np.ndarray]:
     return {_path_name(p): np.asarray(leaf) for p, leaf in paths}
 
 
-def trivial(env_id: str, start_obs: dict[str, np.ndarray]) -> np.ndarray:
-    """Which episodes are trivial (module docstring), from their reset observations."""
-    if env_id not in TRIVIAL_DISTANCE:
+def trivial(env: core.Env, start_obs: dict[str, np.ndarray]) -> np.ndarray:
+    """Which episodes of ``env`` are trivial (module docstring), from their reset observations."""
+    threshold = getattr(env, "trivial_distance", None)
+    if threshold is None:
         return np.zeros(len(next(iter(start_obs.values()))), bool)
     d = np.linalg.norm(start_obs["achieved_goal"] - start_obs["desired_goal"], axis=-1)
-    return d < TRIVIAL_DISTANCE[env_id]
+    return d < threshold
 
 
 def collect(
     env: core.Env,
-    env_id: str,
     episodes: int,
     *,
     filter_trivial: bool = False,
@@ -192,7 +189,8 @@ def collect(
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if expert_noise < 0:
         raise ValueError(f"expert_noise must be >= 0, got {expert_noise}")
-    policy = experts.with_noise(experts.get(env_id, env), expert_noise)
+    env_id = env.env_id
+    policy = experts.with_noise(experts.get(env), expert_noise)
     batch = min(batch, max(4 * episodes, 64))  # filters can keep few of a round
     run = jax.jit(lambda k: rollout.expert_episodes(env, policy, k, batch))
     parts, total, n_success, n_trivial, kept = [], 0, 0, 0, 0
@@ -207,7 +205,7 @@ def collect(
         succ = metrics["success"]
         success = np.asarray(succ[:, -1]) > 0.5
         first = {k: v[:, 0] for k, v in obs.items()}
-        is_trivial = trivial(env_id, first) if filter_trivial else np.zeros_like(success)
+        is_trivial = trivial(env, first) if filter_trivial else np.zeros_like(success)
         keep = ~is_trivial if keep_failures else success & ~is_trivial
         total += len(success)
         n_success += int(success.sum())
@@ -298,9 +296,10 @@ def _read(path: pathlib.Path, arrays: bool = True) -> tuple[dict[str, Any], dict
     return header, data
 
 
-def load(path: str | pathlib.Path, env: core.Env | None = None, env_id: str | None = None) -> Demos:
-    """Read a demos file; with ``env_id``/``env`` check that it belongs to that env and
-    that its shapes match the env's observations and actions.
+def load(path: str | pathlib.Path, env: core.Env | None = None, *, env_id: str | None = None) -> Demos:
+    """Read a demos file; with ``env`` check that it belongs to that env (its ``env_id``) and
+    that its shapes match the env's observations and actions; ``env_id`` checks the id alone
+    (for a caller without an env).
 
     Raises:
       FileNotFoundError: no file at ``path``.
@@ -312,6 +311,8 @@ def load(path: str | pathlib.Path, env: core.Env | None = None, env_id: str | No
     if header.get("format") != FORMAT_VERSION:
         raise ValueError(f"{path}: demos format {header.get('format')} is not supported (this mjxrl reads "
                          f"{FORMAT_VERSION}); write it again with `mjxrl demos collect ENV_ID --out {path}`")
+    if env_id is None and env is not None:
+        env_id = getattr(env, "env_id", None)
     if env_id is not None and header["env_id"] != env_id:
         raise ValueError(f"{path} holds {header['env_id']} demos, not {env_id}; pass a {env_id} demos file")
     for name in ("actions", "rewards", "success"):
@@ -354,7 +355,7 @@ def split(demos: Demos, test_fraction: float, seed: int) -> tuple[Demos, Demos]:
     return demos.select(np.sort(order[n_test:])), demos.select(np.sort(order[:n_test]))
 
 
-CACHE = experts.CACHE / "demos"
+CACHE = files.CACHE / "demos"
 
 
 def _observation_digest(env: core.Env) -> str:
@@ -365,7 +366,7 @@ def _observation_digest(env: core.Env) -> str:
     return hashlib.sha1(repr((spec, getattr(env, "config", None))).encode()).hexdigest()[:8]
 
 
-def cached_split(env: core.Env, env_id: str, train: int, held_out: int, *, seed: int = 0,
+def cached_split(env: core.Env, train: int, held_out: int, *, seed: int = 0,
                  cache: pathlib.Path | None = None, verbose: bool = True) -> tuple[Demos, Demos]:
     """``train`` and ``held_out`` successful, non-trivial expert episodes (the paper's
     filter), collected once per (env, count, seed, expert version) and cached under ``cache``
@@ -374,14 +375,14 @@ def cached_split(env: core.Env, env_id: str, train: int, held_out: int, *, seed:
     The expert's version (:func:`mjxrl.experts.version`: its code and the env's model) is in
     the file's name and header, so a changed expert or model collects afresh; a damaged
     cache file is reported and collected again."""
-    n = train + held_out
+    n, env_id = train + held_out, env.env_id
     version = experts.version(env)
     path = (cache or CACHE) / f"{env_id}_{n}_seed{seed}_{version}_{_observation_digest(env)}.npz"
     data = None
     if path.exists():
         try:
             if read_header(path).get("expert_version") == version:
-                data = load(path, env=env, env_id=env_id)
+                data = load(path, env=env)
                 if not data.physics:  # written before the per-step physical states were recorded
                     data = None
         except ValueError as exc:
@@ -389,6 +390,6 @@ def cached_split(env: core.Env, env_id: str, train: int, held_out: int, *, seed:
     if data is None:
         if verbose:
             print(f"collecting {n} {env_id} demonstrations (cached at {path})", flush=True)
-        data, _ = collect(env, env_id, n, filter_trivial=True, seed=seed, verbose=False)
+        data, _ = collect(env, n, filter_trivial=True, seed=seed, verbose=False)
         save(data, path, extra_header={"expert_version": version, "seed": seed})
     return split(data, held_out / n, seed=seed)

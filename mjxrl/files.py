@@ -14,6 +14,9 @@ import os
 import pathlib
 from typing import IO, Any, Callable
 
+# where mjxrl caches what it computes once per model (expert calibrations, demonstrations)
+CACHE = pathlib.Path(os.environ.get("MJXRL_CACHE", pathlib.Path.home() / ".cache" / "mjxrl"))
+
 
 class WriteError(OSError):
     """A file could not be written; the message names the path, the cause and the fix."""

@@ -29,7 +29,7 @@ SMALL_MODEL = idm.InverseDynamicsConfig(hidden=(32, 32, 32), lstm_size=32)
 @pytest.fixture(scope="module")
 def reach():
     env = mjxrl.make("FetchReach", impl="native")
-    train, held_out = demos.cached_split(env, "FetchReach", 30, 30, verbose=False)  # what the program loads
+    train, held_out = demos.cached_split(env, 30, 30, verbose=False)  # what the program loads
     return env, train, held_out
 
 

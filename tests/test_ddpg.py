@@ -161,7 +161,7 @@ def test_demonstrations_prefill_the_replay_buffer_with_the_envs_own_transitions(
                             {**SMALL, "demo_episodes": 2, "buffer_size": 500, "obs_key": "observation"})
     setup = loops.build(cfg)
     buffer = loops.init_state(setup, 0).source[2]
-    demos = ddpg.load_demos(cfg.learner, setup.env, "FetchReach")
+    demos = ddpg.load_demos(cfg.learner, setup.env)
     assert len(demos) == 2 and demos.success.all()
     n = demos.rewards.size  # FetchReach never terminates: every step of both episodes
     assert int(buffer.size) == n
@@ -169,7 +169,7 @@ def test_demonstrations_prefill_the_replay_buffer_with_the_envs_own_transitions(
     np.testing.assert_allclose(np.asarray(buffer.data["action"][:n]), demos.actions.reshape(n, -1), atol=1e-6)
     path = demos_lib.save(demos, tmp_path / "two.npz")
     with pytest.raises(ValueError, match="demo_episodes 3 needs that many successful demonstrations; .* has 2 of 2"):
-        ddpg.load_demos(ddpg.DDPGConfig(demo_episodes=3, demos_file=str(path)), setup.env, "FetchReach")
+        ddpg.load_demos(ddpg.DDPGConfig(demo_episodes=3, demos_file=str(path)), setup.env)
 
 
 def test_bad_config_names_the_fix():

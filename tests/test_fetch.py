@@ -168,7 +168,7 @@ EXPERT_FLOORS = {"FetchReach": 0.99, "FetchPush": 0.9, "FetchPickAndPlace": 0.9,
 
 @pytest.mark.parametrize("name", TASKS)
 def test_expert_success_floor(envs, name):
-    rate = experts.evaluate(envs[name], experts.get(name), jax.random.PRNGKey(11), 300)
+    rate = experts.evaluate(envs[name], experts.get(envs[name]), jax.random.PRNGKey(11), 300)
     assert rate >= EXPERT_FLOORS[name], f"{name} expert success {rate:.3f} < {EXPERT_FLOORS[name]}"
 
 
@@ -179,7 +179,7 @@ def test_unknown_expert_lists_valid():
 
 @pytest.fixture(scope="module")
 def reach_demos(envs):
-    return demos.collect(envs["FetchReach"], "FetchReach", 12, filter_trivial=True, seed=0, batch=64, verbose=False)
+    return demos.collect(envs["FetchReach"], 12, filter_trivial=True, seed=0, batch=64, verbose=False)
 
 
 def test_demos_filter_and_contents(envs, reach_demos):
@@ -204,7 +204,7 @@ def test_demo_replays_from_its_start(envs, reach_demos):
 def test_demos_round_trip_and_errors(tmp_path, envs, reach_demos):
     data, _ = reach_demos
     path = demos.save(data, tmp_path / "reach.npz")
-    back = demos.load(path, env=envs["FetchReach"], env_id="FetchReach")
+    back = demos.load(path, env=envs["FetchReach"])
     assert back.env_id == "FetchReach" and len(back) == len(data)
     for k in data.obs:
         np.testing.assert_array_equal(back.obs[k], data.obs[k])
@@ -245,27 +245,27 @@ def test_demo_cache_is_keyed_by_expert_version_and_rewritten_when_damaged(tmp_pa
                                                                          capsys):
     env, data = envs["FetchReach"], reach_demos[0]
     calls = []
-    monkeypatch.setattr(demos, "collect", lambda *a, **k: (calls.append(a[2]) or data.select(np.arange(a[2])), {}))
-    train, held_out = demos.cached_split(env, "FetchReach", 6, 4, cache=tmp_path, verbose=False)
+    monkeypatch.setattr(demos, "collect", lambda *a, **k: (calls.append(a[1]) or data.select(np.arange(a[1])), {}))
+    train, held_out = demos.cached_split(env, 6, 4, cache=tmp_path, verbose=False)
     assert calls == [10] and len(train) == 6 and len(held_out) == 4
     (path,) = tmp_path.glob("*.npz")
     version = experts.version(env)
     assert path.name.startswith(f"FetchReach_10_seed0_{version}_") and demos.read_header(path)["expert_version"] == version
-    demos.cached_split(env, "FetchReach", 6, 4, cache=tmp_path, verbose=False)
+    demos.cached_split(env, 6, 4, cache=tmp_path, verbose=False)
     assert calls == [10], "the cache is reused"
     path.write_bytes(path.read_bytes()[:100])  # e.g. a killed writer of an older mjxrl
-    again, _ = demos.cached_split(env, "FetchReach", 6, 4, cache=tmp_path, verbose=False)
+    again, _ = demos.cached_split(env, 6, 4, cache=tmp_path, verbose=False)
     assert calls == [10, 10] and "collecting the demonstrations again" in capsys.readouterr().err
     np.testing.assert_array_equal(again.actions, train.actions)
     assert not [p for p in tmp_path.iterdir() if p != path], "written atomically: no temporary files left"
     # other observations (e.g. pixels on) are another cache file, not a rewrite of this one
     shapes = env.observation_shapes()
     monkeypatch.setattr(env, "observation_shapes", lambda: {**shapes, "pixels": (8, 8, 3)})
-    demos.cached_split(env, "FetchReach", 6, 4, cache=tmp_path, verbose=False)
+    demos.cached_split(env, 6, 4, cache=tmp_path, verbose=False)
     assert calls == [10, 10, 10] and len(list(tmp_path.glob("*.npz"))) == 2 and path.exists()
     # so is another model setting of the same task
     monkeypatch.setattr(env, "config", dataclasses.replace(env.config, solver_iterations=env.config.solver_iterations + 1))
-    demos.cached_split(env, "FetchReach", 6, 4, cache=tmp_path, verbose=False)
+    demos.cached_split(env, 6, 4, cache=tmp_path, verbose=False)
     assert calls == [10, 10, 10, 10] and len(list(tmp_path.glob("*.npz"))) == 3
 
 

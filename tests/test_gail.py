@@ -26,7 +26,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def reach_demos(env):
-    data, _ = demos.collect(env, "FetchReach", 16, filter_trivial=True, seed=0, batch=64, verbose=False)
+    data, _ = demos.collect(env, 16, filter_trivial=True, seed=0, batch=64, verbose=False)
     return data
 
 
@@ -152,7 +152,7 @@ def test_gail_run_resumes_exactly(tmp_path, monkeypatch):
 def test_jaco_curriculum_starts_from_each_stage_exactly():
     env = mjxrl.make("JacoLift", impl="native", pixels=False)
     experts.version(env)  # expert data of the Jaco tasks is keyed by their start
-    data, _ = demos.collect(env, "JacoLift", 4, seed=0, batch=4, verbose=False)
+    data, _ = demos.collect(env, 4, seed=0, batch=4, verbose=False)
     assert data.physics["qpos"].shape[:2] == (4, 101)
     pool = demos.curriculum_pool(data)
     assert set(pool.clusters) == {0, 1, 2}  # initial, reach, lift: the expert passes every stage
@@ -286,10 +286,10 @@ def test_demonstrations_of_a_pixel_env_come_from_its_state_twin():
     from mjxrl.algos.gail.program import demo_env
 
     env = core.make("JacoLift", pixels=True, block_mass=0.12)
-    twin = demo_env(env, "JacoLift")
+    twin = demo_env(env)
     assert twin.config == dataclasses.replace(env.config, pixels=False)
     assert "pixels" not in twin.observation_shapes() and "object" in twin.observation_shapes()
-    assert demo_env(twin, "JacoLift") is twin
+    assert demo_env(twin) is twin
 
 
 def test_visuomotor_replay_encodes_all_frames_at_once_and_matches_stepping():

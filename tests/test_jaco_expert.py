@@ -17,7 +17,7 @@ import pytest
 import flagged_process
 import mjxrl
 from mjxrl import demos, experts, rollout
-from mjxrl.envs import jaco
+from mjxrl.envs import jaco, jaco_kinematics
 
 
 @pytest.fixture(scope="module")
@@ -26,12 +26,12 @@ def lift():
 
 
 def test_forward_kinematics_matches_mujoco(lift):
-    kin = experts.jaco_kinematics(lift.physics.mj_model)
+    kin = jaco_kinematics.jaco_kinematics(lift.physics.mj_model)
 
     @jax.jit
     def both(key):
         s = lift.reset(key)
-        return experts.jaco_forward(kin, s.data.qpos[lift._arm_qpos]), s
+        return jaco_kinematics.jaco_forward(kin, s.data.qpos[lift._arm_qpos]), s
 
     for seed in range(3):
         (site, mat, jac), s = both(jax.random.PRNGKey(seed))
@@ -45,7 +45,7 @@ def test_registered():
 
 
 def test_expert_lifts_the_block(lift):
-    policy = experts.get("JacoLift", lift)
+    policy = experts.get(lift)
     *_, metrics = jax.jit(lambda k: rollout.expert_episodes(lift, policy, k, 8))(jax.random.PRNGKey(0))
     max_stage = np.asarray(metrics["max_stage"][:, -1])
     assert (max_stage == 2).sum() >= 7, max_stage
@@ -55,7 +55,7 @@ def test_expert_lifts_the_block(lift):
 @pytest.fixture(scope="module")
 def lift_demos():
     env = mjxrl.make("JacoLift", impl="native", pixels=False, randomise=True)
-    data, counts = demos.collect(env, "JacoLift", 2, seed=0, batch=4, verbose=False)
+    data, counts = demos.collect(env, 2, seed=0, batch=4, verbose=False)
     return env, data, counts
 
 
@@ -72,7 +72,7 @@ def test_demos_hold_full_start_and_stages(lift_demos):
 def test_demos_round_trip_and_exact_replay(tmp_path, lift_demos):
     env, data, _ = lift_demos
     path = demos.save(data, tmp_path / "lift.npz")
-    back = demos.load(path, env=env, env_id="JacoLift")
+    back = demos.load(path, env=env)
     for name in ("start", "obs", "metrics"):
         a, b = getattr(data, name), getattr(back, name)
         assert set(a) == set(b) and all(np.array_equal(a[k], b[k]) for k in a)
@@ -114,7 +114,7 @@ def test_old_format_fetch_file_still_loads(tmp_path):
     path = tmp_path / "old.npz"
     with open(path, "wb") as f:
         np.savez_compressed(f, **arrays)
-    data = demos.load(path, env=env, env_id="FetchReach")
+    data = demos.load(path, env=env)
     assert data.metrics == {} and len(data) == n
     for start in (data.episode_start(1), data.episode_start(1, env)):
         assert isinstance(start, mjxrl.core.EpisodeStart)
@@ -125,7 +125,7 @@ def test_old_format_fetch_file_still_loads(tmp_path):
 def _native_grasp() -> tuple[np.ndarray, np.ndarray]:
     """One closed-loop native JacoLift expert episode (seed 0): its actions and the block's height."""
     native = mjxrl.make("JacoLift", impl="native", pixels=False)
-    policy = experts.get("JacoLift", native)
+    policy = experts.get(native)
 
     @jax.jit
     def closed_loop(k):

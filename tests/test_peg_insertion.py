@@ -117,21 +117,21 @@ def test_wrist_camera_sees_the_peg_and_the_tube_at_the_start():
 
 def test_expert_inserts_and_the_demo_noise_gives_the_papers_mix():
     env = _env()
-    clean = experts.evaluate(env, experts.get("PegInsertion", env), jax.random.PRNGKey(0), 100)
+    clean = experts.evaluate(env, experts.get(env), jax.random.PRNGKey(0), 100)
     assert clean >= 0.9, clean
     noise = demos.preset("PegInsertion").expert_noise
-    noisy = experts.evaluate(env, experts.with_noise(experts.get("PegInsertion", env), noise), jax.random.PRNGKey(1), 100)
+    noisy = experts.evaluate(env, experts.with_noise(experts.get(env), noise), jax.random.PRNGKey(1), 100)
     assert 0.3 <= noisy <= 0.5, noisy  # the paper: 19 of 50 demonstrations succeed
 
 
 def test_expert_inserts_on_the_chain_string():
     env = _env("chain")
-    assert experts.evaluate(env, experts.get("PegInsertion", env), jax.random.PRNGKey(0), 64) >= 0.9
+    assert experts.evaluate(env, experts.get(env), jax.random.PRNGKey(0), 64) >= 0.9
 
 
 def test_demos_keep_failures_and_replay_exactly(tmp_path):
     env = _env()
-    data, counts = demos.collect(env, "PegInsertion", 8, seed=0, expert_noise=0.4, keep_failures=True, verbose=False)
+    data, counts = demos.collect(env, 8, seed=0, expert_noise=0.4, keep_failures=True, verbose=False)
     assert len(data) == 8 and counts["kept"] == 8
     assert 0 < data.success.sum() < 8  # a mix (seed 0)
     path = demos.save(data, tmp_path / "peg.npz")
@@ -245,21 +245,21 @@ def test_wrist_camera_sees_the_peg_and_the_tube_at_the_start():
 
 def test_expert_inserts_and_the_demo_noise_gives_the_papers_mix():
     env = _env()
-    clean = experts.evaluate(env, experts.get("PegInsertion", env), jax.random.PRNGKey(0), 100)
+    clean = experts.evaluate(env, experts.get(env), jax.random.PRNGKey(0), 100)
     assert clean >= 0.9, clean
     noise = demos.preset("PegInsertion").expert_noise
-    noisy = experts.evaluate(env, experts.with_noise(experts.get("PegInsertion", env), noise), jax.random.PRNGKey(1), 100)
+    noisy = experts.evaluate(env, experts.with_noise(experts.get(env), noise), jax.random.PRNGKey(1), 100)
     assert 0.3 <= noisy <= 0.5, noisy  # the paper: 19 of 50 demonstrations succeed
 
 
 def test_expert_inserts_on_the_chain_string():
     env = _env("chain")
-    assert experts.evaluate(env, experts.get("PegInsertion", env), jax.random.PRNGKey(0), 64) >= 0.9
+    assert experts.evaluate(env, experts.get(env), jax.random.PRNGKey(0), 64) >= 0.9
 
 
 def test_demos_keep_failures_and_replay_exactly(tmp_path):
     env = _env()
-    data, counts = demos.collect(env, "PegInsertion", 8, seed=0, expert_noise=0.4, keep_failures=True, verbose=False)
+    data, counts = demos.collect(env, 8, seed=0, expert_noise=0.4, keep_failures=True, verbose=False)
     assert len(data) == 8 and counts["kept"] == 8
     assert 0 < data.success.sum() < 8  # a mix (seed 0)
     path = demos.save(data, tmp_path / "peg.npz")

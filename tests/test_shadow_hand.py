@@ -154,16 +154,16 @@ EXPERT_FLOOR = 0.85  # 1000-episode rate 0.91 (experts.py); 200 episodes, fixed 
 
 
 def test_expert_success_floor(env):
-    rate = experts.evaluate(env, experts.get("HandReach", env), jax.random.PRNGKey(11), 200)
+    rate = experts.evaluate(env, experts.get(env), jax.random.PRNGKey(11), 200)
     assert rate >= EXPERT_FLOOR, f"HandReach expert success {rate:.3f} < {EXPERT_FLOOR}"
 
 
 def test_expert_targets_match_under_relative_control(env):
     """The expert asks for the same actuator targets in either control mode (from the
     same observation); relative control itself cannot hold a curled distal joint (see
-    experts.hand_reach), which is the reference's semantics, not the expert's."""
+    mjxrl.envs.shadow_hand_expert), which is the reference's semantics, not the expert's."""
     rel = mjxrl.make("HandReach", impl="native", relative_control=True)
-    p_abs, p_rel = experts.get("HandReach", env), experts.get("HandReach", rel)
+    p_abs, p_rel = experts.get(env), experts.get(rel)
     state = env.reset(jax.random.PRNGKey(1))
     a_rel = p_rel(state.obs, None)
     u_abs = np.asarray(env.ctrl(state.data.qpos, p_abs(state.obs, None)))
@@ -175,7 +175,7 @@ def test_expert_targets_match_under_relative_control(env):
 
 @pytest.fixture(scope="module")
 def hand_demos(env):
-    return demos.collect(env, "HandReach", 6, filter_trivial=True, seed=0, batch=16, verbose=False)
+    return demos.collect(env, 6, filter_trivial=True, seed=0, batch=16, verbose=False)
 
 
 def test_demos_round_trip_and_replay(tmp_path, env, hand_demos):
@@ -184,7 +184,7 @@ def test_demos_round_trip_and_replay(tmp_path, env, hand_demos):
     assert len(data) == 6 and data.success.all()
     assert data.obs["observation"].shape == (6, 51, 63) and data.actions.shape == (6, 50, 20)
     assert data.start["goal"].shape == (6, 15)
-    back = demos.load(demos.save(data, tmp_path / "hand.npz"), env=env, env_id="HandReach")
+    back = demos.load(demos.save(data, tmp_path / "hand.npz"), env=env)
     for k in data.obs:
         np.testing.assert_array_equal(back.obs[k], data.obs[k])
     np.testing.assert_array_equal(back.actions, data.actions)
@@ -198,7 +198,7 @@ def test_demos_round_trip_and_replay(tmp_path, env, hand_demos):
 
 
 def test_cli_demos_collect_hand(tmp_path, capsys, env):
-    experts.get("HandReach", env)  # calibration cached for the CLI's own env
+    experts.get(env)  # calibration cached for the CLI's own env
     out = tmp_path / "hand.npz"
     assert cli.main(["demos", "collect", "HandReach", "--episodes", "3", "--batch", "8", "--out", str(out)]) == 0
     assert "kept 3/" in capsys.readouterr().out

@@ -24,24 +24,24 @@ def base_env(env: core.Env) -> core.Env:
     return env
 
 
-def frameless(env: core.Env, env_id: str) -> core.Env:
+def frameless(env: core.Env) -> core.Env:
     """The env under every wrapper, without rendering where its config has a ``pixels`` switch
     (demonstrations are replayed from their starts and actions: their frames are not needed)."""
     inner = base_env(env)
     if not getattr(inner.config, "pixels", False):
         return inner
     fields = {f.name: getattr(inner.config, f.name) for f in dataclasses.fields(inner.config)}
-    return core.make(env_id, **{**fields, "pixels": False})
+    return core.make(env.env_id, **{**fields, "pixels": False})
 
 
-def load_demos(config: DDPGConfig, env: core.Env, env_id: str) -> demos_lib.Demos:
+def load_demos(config: DDPGConfig, env: core.Env) -> demos_lib.Demos:
     """``config.demo_episodes`` successful demonstrations: from ``config.demos_file``, else the
     env's scripted expert (collected once, without frames, and cached, as ``mjxrl demos collect``)."""
-    inner = base_env(env) if config.demos_file else frameless(env, env_id)
+    inner = base_env(env) if config.demos_file else frameless(env)
     if config.demos_file:
-        demos = demos_lib.load(config.demos_file, env=inner, env_id=env_id)
+        demos = demos_lib.load(config.demos_file, env=inner, env_id=env.env_id)
     else:
-        demos = demos_lib.cached_split(inner, env_id, config.demo_episodes, 0)[0]
+        demos = demos_lib.cached_split(inner, config.demo_episodes, 0)[0]
     good = np.flatnonzero(demos.success)
     if len(good) < config.demo_episodes:
         raise ValueError(f"ddpg.demo_episodes {config.demo_episodes} needs that many successful demonstrations; "
@@ -84,7 +84,7 @@ def program(config: DDPGConfig, env: core.Env, train: Any,
     vec = wrappers.VecEnv(env, train.num_envs, train.reset_pool)
     per_collect = train.num_envs * config.unroll_length
     grad_steps = config.grad_steps or per_collect
-    prefill = demo_transitions(env, load_demos(config, env, train.env_id)) if config.demo_episodes else None
+    prefill = demo_transitions(env, load_demos(config, env)) if config.demo_episodes else None
     source = program_lib.replay(vec, learner, config.unroll_length, config.buffer_size, config.batch_size, grad_steps,
                                 config.warmup_steps, prefill)
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import Any, Literal
 
 from mjxrl.algos import inverse_dynamics as idm
 from mjxrl.algos.ppo import PPOConfig
@@ -59,21 +59,23 @@ class ExplorationConfig:
         """The method's canonical name (``ours`` is ``adversarial``)."""
         return ALIASES.get(self.method, self.method)
 
-    def warmup(self, env_id: str) -> int:
-        """Random-action samples before a learned collector takes over."""
+    def warmup(self, env: Any) -> int:
+        """Random-action samples before a learned collector takes over (default: the env's
+        ``exploration_warmup``, 0 where it has none)."""
         if self.warmup_samples >= 0:
             return self.warmup_samples
-        return 30_000 if env_id == "HandReach" else 0
+        return int(getattr(env, "exploration_warmup", 0))
 
-    def model_action_size(self, env_id: str, action_size: int) -> int:
+    def model_action_size(self, env: Any) -> int:
         """Action dims the model predicts: the paper's model "infers the gripper's action
-        in 3-dimensional space" on the arm tasks; the gripper command a[3] has no effect
-        where the gripper is blocked (Reach, Push, Slide), so it is left out there (it
-        would only add irreducible noise to L_I and to the agent's reward). PickAndPlace
-        needs the grasp: all 4."""
+        in 3-dimensional space" on the arm tasks; the default is the env's
+        ``controlled_action_size`` (the gripper command a[3] has no effect where the gripper
+        is blocked, Reach, Push, Slide, so it is left out there: it would only add
+        irreducible noise to L_I and to the agent's reward; PickAndPlace needs the grasp)."""
+        action_size = env.action_size
         if self.model_actions > 0:
             return min(self.model_actions, action_size)
-        return 3 if env_id in ("FetchReach", "FetchPush", "FetchSlide") else action_size
+        return int(getattr(env, "controlled_action_size", action_size))
 
     def validate(self) -> None:
         """Raise ``ValueError`` on values that cannot work."""

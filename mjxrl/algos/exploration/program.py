@@ -55,7 +55,7 @@ def agent_config(config: ExplorationConfig, num_envs: int, horizon: int) -> ppo.
     return dataclasses.replace(a, unroll_length=horizon, num_minibatches=num_envs // a.batch_size)
 
 
-def collector(config: ExplorationConfig, env_id: str, state_size: int, action_size: int, num_envs: int,
+def collector(config: ExplorationConfig, env: core.Env, state_size: int, action_size: int, num_envs: int,
               horizon: int, reward_fn, constrain=lambda axis, size: None) -> tuple[learner_lib.Learner, Any]:
     """The method's collecting learner and the reward it is relabelled with (or ``None``);
     ``constrain`` is the engine's sharding hook (the agent's minibatches)."""
@@ -75,7 +75,7 @@ def collector(config: ExplorationConfig, env_id: str, state_size: int, action_si
             reward = None
         else:
             inner, reward = agent, reward_fn
-    return collectors.warmup(inner, config.warmup(env_id), action_size), reward
+    return collectors.warmup(inner, config.warmup(env), action_size), reward
 
 
 def inverse_model(config: ExplorationConfig, env: core.Env, train: Any) -> learner_lib.Learner:
@@ -83,7 +83,7 @@ def inverse_model(config: ExplorationConfig, env: core.Env, train: Any) -> learn
     ``buffer_episodes`` caps it) for ``train.num_envs`` episodes per round."""
     state_size = jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs[STATE_KEY].shape[-1]
     rounds = math.ceil(train.total_steps / (train.num_envs * env.episode_length))
-    return idm.make(config.model, state_size, config.model_action_size(train.env_id, env.action_size),
+    return idm.make(config.model, state_size, config.model_action_size(env),
                     capacity=config.buffer_episodes or rounds * train.num_envs, horizon=env.episode_length,
                     batches_per_episode=config.model_batches_per_episode, state_key=STATE_KEY,
                     record_losses=config.record_losses)
@@ -98,12 +98,12 @@ def program(config: ExplorationConfig, env: core.Env, train: Any,
         raise ValueError(f"--algo exploration needs goal-task observations with {STATE_KEY!r} (Fetch*, HandReach); "
                          f"{env_id} has {', '.join(spec)}")
     state_size, action_size = spec[STATE_KEY].shape[-1], env.action_size
-    model_actions = config.model_action_size(env_id, action_size)
+    model_actions = config.model_action_size(env)
     model = inverse_model(config, env, train)
-    policy, reward = collector(config, env_id, state_size, action_size, num_envs, horizon,
+    policy, reward = collector(config, env, state_size, action_size, num_envs, horizon,
                                adversarial_reward(config, model_actions), constrain)
     learner = learner_lib.with_model(policy, model, reward)
-    train_demos, eval_demos = demos_lib.cached_split(env, env_id, config.train_demos, config.eval_demos,
+    train_demos, eval_demos = demos_lib.cached_split(env, config.train_demos, config.eval_demos,
                                                      seed=config.demo_seed)
     if config.collector == "demo":
         source = program_lib.episodes_from({STATE_KEY: jnp.asarray(train_demos.obs[STATE_KEY])},

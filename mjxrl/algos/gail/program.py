@@ -44,7 +44,7 @@ def demo_features(config: disc_lib.DiscriminatorConfig, demos: demos_lib.Demos) 
     return np.asarray(x).reshape(-1, x.shape[-1])
 
 
-def demo_env(env: core.Env, env_id: str) -> core.Env:
+def demo_env(env: core.Env) -> core.Env:
     """The env whose demonstrations GAIL uses: ``env``, or, when its config renders pixels
     (``pixels=True``), the same task without rendering. The discriminator reads object
     features and the curriculum physical states, never frames, and rendering every step
@@ -53,23 +53,23 @@ def demo_env(env: core.Env, env_id: str) -> core.Env:
     if not getattr(cfg, "pixels", False):
         return env
     fields = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}
-    return core.make(env_id, **{**fields, "pixels": False})
+    return core.make(env.env_id, **{**fields, "pixels": False})
 
 
-def load_demos(config: GAILConfig, env: core.Env, env_id: str) -> demos_lib.Demos:
+def load_demos(config: GAILConfig, env: core.Env) -> demos_lib.Demos:
     """``config.demos_file`` (checked against :func:`demo_env`), else the scripted expert's
     demos in it (collected once and cached)."""
-    env = demo_env(env, env_id)
+    env = demo_env(env)
     if config.demos_file:
-        return demos_lib.load(config.demos_file, env=env, env_id=env_id)
-    return demos_lib.cached_split(env, env_id, config.num_demos, 0, seed=config.demo_seed)[0]
+        return demos_lib.load(config.demos_file, env=env)
+    return demos_lib.cached_split(env, config.num_demos, 0, seed=config.demo_seed)[0]
 
 
 def program(config: GAILConfig, env: core.Env, train: Any,
             constrain: Callable[[int, int], Any]) -> program_lib.Program:
     """PPO + discriminator on ``train.num_envs`` envs (see the module docstring)."""
     config.validate()
-    demos = load_demos(config, env, train.env_id)
+    demos = load_demos(config, env)
     model = disc_lib.make(config.discriminator, demo_features(config.discriminator, demos))
     compose = lambda ppo_learner: learner_lib.with_model(ppo_learner, model, hybrid_reward(config))  # noqa: E731
     train_env = env
