@@ -4,8 +4,8 @@ compile times.
 
 Usage::
 
-    python -m benchmarks.backend_agreement --out benchmarks/results/cpu_fetch_agreement.json
-    python -m benchmarks.backend_agreement --env-ids HandReach --out benchmarks/results/cpu_hand_agreement.json
+    python -m benchmarks.backend_agreement --variant fetch
+    python -m benchmarks.backend_agreement --env-ids HandReach --variant hand
 """
 
 from __future__ import annotations

@@ -10,9 +10,9 @@ body's height is compared per step (the grasp-parity check of ``tests/test_jaco_
 This separates a collision difference (a contact one backend does not generate for the
 same state) from a dynamics one.
 
-    python -m benchmarks.contact_parity --env-id JacoLift --geom block_0 --out benchmarks/results/cpu_contact_parity_jaco_lift.json
+    python -m benchmarks.contact_parity --env-id JacoLift --geom block_0 --variant jaco_lift
     python -m benchmarks.contact_parity --env-id JacoLift --set fingertip_spheres=0 \
-        --out benchmarks/results/cpu_contact_parity_jaco_lift-capsules.json
+        --variant jaco_lift_capsules
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ Rows (``kind``):
   through ``lax.map``), with the mean f_Q gain over the actor's plan (random networks of the
   paper's sizes: the cost, not the benefit, is what this row measures).
 
-    python -m benchmarks.ddpg_throughput --out benchmarks/results/cpu_ddpg_throughput.json
+    python -m benchmarks.ddpg_throughput
 """
 
 from __future__ import annotations

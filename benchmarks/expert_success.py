@@ -2,9 +2,9 @@
 
 Usage::
 
-    python -m benchmarks.expert_success --episodes 1000 --out benchmarks/results/cpu_expert_success.json
+    python -m benchmarks.expert_success --episodes 1000
     python -m benchmarks.expert_success --env-ids JacoLift,JacoStack,JacoClear --episodes 100 \
-        --out benchmarks/results/cpu_expert_success_jaco.json
+        --variant jaco
 
 Envs with staged rewards (Jaco) also report the mean highest stage reached
 (``mean_max_stage``; success is the final stage at the last step). Envs with pixel

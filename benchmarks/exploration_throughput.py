@@ -10,7 +10,7 @@ reference); the variant ``stepped`` is the reference formulation of the inverse 
 loss: the whole flax network stepped inside the time loop (``episode_losses`` before the
 FC stack, gate inputs and head were batched over time)::
 
-    python -m benchmarks.exploration_throughput --out benchmarks/results/cpu_exploration_throughput.json
+    python -m benchmarks.exploration_throughput
 """
 
 from __future__ import annotations

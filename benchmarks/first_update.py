@@ -1,4 +1,4 @@
-"""Time from process start to the first PPO update (issue 8), cold and with the persistent compilation cache warm.
+"""Time from process start to the first PPO update, cold and with the persistent compilation cache warm.
 
 Each variant is a fresh Python process (imports, env build, XLA compilation and the first
 training chunk all count); the clock starts in the launcher just before the process is
@@ -12,7 +12,7 @@ spawned. Variants:
     (XLA splits the LLVM module and compiles the parts on all cores; off by default);
   * ``cold_fast``: both of the above.
 
-    python -m benchmarks.first_update --out benchmarks/results/gpu_first_update.json [--set KEY=VALUE ...]
+    python -m benchmarks.first_update [--set SECTION.KEY=VALUE ...]    # on the GPU: bash benchmarks/device.sh gpu-scaling
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ rewards, flags, final observations, metrics) plus the ``info`` dict. ``ratio`` =
 reference: the price of leaving JAX every step. Both sides step the same fixed uniform-random
 action batch (physics costs depend on the actions). Rounds alternate the two sides; medians.
 
-    python -m benchmarks.gym_adapter --out benchmarks/results/cpu_gym_adapter.json
+    python -m benchmarks.gym_adapter
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ Rows (``kind``):
 
 Usage::
 
-    python -m benchmarks.jaco_throughput --mode cpu --out benchmarks/results/cpu_jaco_throughput.json
+    python -m benchmarks.jaco_throughput --mode cpu
     bash benchmarks/run_gpu_jaco.sh     # GPU machine: --mode gpu
 """
 

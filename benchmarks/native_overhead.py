@@ -1,4 +1,4 @@
-"""Where a native env step's time goes beyond ``Batch.step`` (issue 3's bound, NOTES.md native entry 7).
+"""Where a native env step's time goes beyond ``Batch.step`` (the bound on native/bare: benchmarks/notes/native_overhead.md).
 
 For each env count, three timings of ``jit(scan(vmap(env.step)))`` on CheetahRun (random actions):
 
@@ -11,7 +11,7 @@ For each env count, three timings of ``jit(scan(vmap(env.step)))`` on CheetahRun
 
 Usage::
 
-    python -m benchmarks.native_overhead --out benchmarks/results/cpu_native_overhead.json
+    python -m benchmarks.native_overhead
 """
 
 from __future__ import annotations

@@ -14,10 +14,10 @@ the same CPU, in one process, from the same reset states, with random actions:
 
 Usage::
 
-    python -m benchmarks.native_throughput --out benchmarks/results/cpu_native_throughput.json
+    python -m benchmarks.native_throughput
     python -m benchmarks.native_throughput --envs 256,1024,4096 --threads 16 --out gpu_host.json
     python -m benchmarks.native_throughput --env-ids FetchReach,FetchPush,FetchPickAndPlace,FetchSlide --no-jax \
-        --envs 256,1024 --steps 20 --out benchmarks/results/cpu_fetch_native_throughput.json
+        --envs 256,1024 --steps 20 --variant fetch
 """
 
 from __future__ import annotations

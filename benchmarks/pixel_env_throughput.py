@@ -21,7 +21,7 @@ protocols (``paper``: 420 agent steps; ``benchmark``: 1000 physics steps, dm_con
 
 Usage::
 
-    python -m benchmarks.pixel_env_throughput --out benchmarks/results/cpu_pixel_env_throughput.json
+    python -m benchmarks.pixel_env_throughput
     (GPU, MJX-JAX physics + ray caster at 4096 envs: bash benchmarks/run_gpu_pixel_envs.sh)
 """
 

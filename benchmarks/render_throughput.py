@@ -10,7 +10,7 @@ pixel wrapper costs per step once poses exist). The reference is ``mujoco.Render
 scene and size in a subprocess, measured in the same run; ``agreement`` is the fraction
 of pixels whose geom id matches the reference's segmentation on 8 of the states.
 
-    python -m benchmarks.render_throughput --out benchmarks/results/cpu_render_throughput.json
+    python -m benchmarks.render_throughput
     (GPU: bash benchmarks/run_gpu_render.sh)
 """
 

@@ -14,7 +14,7 @@ defaults on a CPU; the batch grows with the device count either way.
 
 Usage::
 
-    python -m benchmarks.scaling --out benchmarks/results/gpu_scaling.json          # every device count that fits
+    python -m benchmarks.scaling          # every device count that fits
     XLA_FLAGS=--xla_force_host_platform_device_count=2 JAX_PLATFORMS=cpu \\
         python -m benchmarks.scaling --per-device-envs 8 --chunks 1 --out /tmp/scaling.json   # fake devices: a code check only
 """

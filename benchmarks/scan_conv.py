@@ -6,7 +6,7 @@ reference, one jitted call) and per step of a 3-step ``lax.scan`` of the same co
 in the same process: ``ratio`` = per scan step / alone. On XLA:CPU the gradients ran many
 times slower inside the scan, which is why ``train_autoencoder`` loops on the host.
 
-    python -m benchmarks.scan_conv --out benchmarks/results/cpu_scan_conv.json
+    python -m benchmarks.scan_conv
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ length is the cost: a vmapped while loop runs as long as its slowest env).
 
 Usage::
 
-    python -m benchmarks.solver_settings --env-id HandReach --out benchmarks/results/cpu_hand_solver.json
+    python -m benchmarks.solver_settings --env-id HandReach --variant hand
     python -m benchmarks.solver_settings --env-id FetchPush --settings 100/50,10/10,5/5 --out ...
 """
 

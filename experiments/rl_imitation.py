@@ -58,7 +58,7 @@ MODULE = "experiments.rl_imitation"
 # Not the paper's discriminator training (no penalty, 5 steps at 1e-4, r = -log(1 - D)): pure GAIL
 # learnt FetchReach on the CPU only with a gradient penalty of 10 on D's normalised input and a
 # near-optimal D each iteration (50 steps at 1e-3); the logit reward was the steadier form
-# (benchmarks/results/cpu_gail_fetch_reach_attempts.json). Both budgets use these.
+# (experiments/results/cpu-2core/gail_attempts/FetchReach.json). Both budgets use these.
 STRONG_DISCRIMINATOR = {"discriminator.gradient_penalty": 10.0, "discriminator.learning_rate": 1e-3,
                         "discriminator.updates_per_batch": 50, "discriminator.reward_form": "logit"}
 
