@@ -59,7 +59,7 @@ Deviations from dm_control's model (all for MJX-JAX, the same model on every bac
     its capsule instead (the capsule still meets the table): MJX-JAX's capsule-box test
     (``capsule_convex``) drops shallow fingertip contacts native MuJoCo keeps, and the grasp
     then differs between backends by millimetres; sphere-box is exact on both
-    (``benchmarks/NOTES.md``, contact_parity). Four keeps the static contact budget at 96.
+    (``benchmarks/notes/contact_parity.md``). Four keeps the static contact budget at 96.
     The robot does not collide with itself (dm_control excludes only adjacent bodies);
     it collides with the blocks and the table, the blocks with each other and the table.
   * Friction: robot colliders have sliding friction 0.5 and the table 0.4 (dm_control's

@@ -34,7 +34,7 @@ episode                    50 steps, truncated only
 =========================  ==================================================================
 
 Expert (``mjxrl.envs.shadow_hand_expert``): success 0.910 over 1000 episodes (native, seed 0;
-``benchmarks/results/cpu_expert_success_hand.json``); 0.593 with ``finger_contacts=True``.
+``benchmarks/results/cpu-2core/expert_success-hand.json``); 0.593 with ``finger_contacts=True``.
 Parity with the reference: ``tests/test_hand_oracle.py``; native vs MJX-JAX: joints
 5.5e-6 rad after one step, 2.8e-5 after ten (``tests/test_shadow_hand.py``).
 
@@ -68,9 +68,9 @@ but the reference's collision bits kept it builds a collision function for every
 candidate geom pair the broad phase allows (the hand's capsules, boxes and the
 forearm's convex mesh against the floor and each other): 724 constraint rows, 44 s to
 compile and 138 ms per control step for one env on a 2-core CPU. With only the 19
-explicit pairs: 112 rows, 24 s, 9 ms (``benchmarks/NOTES.md``, HandReach). On an H100 the
+explicit pairs: 112 rows, 24 s, 9 ms (``benchmarks/notes/backend_agreement.md``, HandReach). On an H100 the
 default model compiles in 15 s and steps 4096 envs at 40K env steps/s (1.78x native
-MuJoCo on that machine's 16 cores; ``benchmarks/results/gpu_fetch_mjx_throughput.json``).
+MuJoCo on that machine's 16 cores; ``benchmarks/results/h100/mjx_throughput-fetch.json``).
 """
 
 from __future__ import annotations

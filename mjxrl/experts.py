@@ -10,7 +10,7 @@ the host (cached under ``$MJXRL_CACHE``, ``~/.cache/mjxrl``).
 
 Measured success (native physics, 1000 episodes, seed 0; floors asserted in
 ``tests/test_fetch.py``; reproduce with ``python -m benchmarks.expert_success --episodes
-1000 --out benchmarks/results/cpu_expert_success.json``):
+1000 --out benchmarks/results/cpu-2core/expert_success.json``):
 
 ==================  =======  =====
 task                success  floor
@@ -22,16 +22,16 @@ FetchSlide          0.416    0.30
 HandReach           0.910    0.85 (200 episodes)
 ==================  =======  =====
 
-HandReach (``benchmarks/results/cpu_expert_success_hand.json``): per goal case over 1000
+HandReach (``benchmarks/results/cpu-2core/expert_success-hand.json``): per goal case over 1000
 episodes, fore/middle/little finger meeting the thumb 0.98/1.00/1.00, the ring finger
 0.60 (its joint limits end 8 mm short of the noise-free goal), "keep the initial tips"
 1.00. With ``finger_contacts=True`` (the reference's finger contact pairs): 0.593
-(``cpu_expert_success_hand_contacts.json``): the distal capsules stop the tips 12-14 mm
+(``benchmarks/results/cpu-2core/expert_success-hand_contacts.json``): the distal capsules stop the tips 12-14 mm
 apart where the goals put them 4-8 mm apart.
 
 Jaco block tasks (native physics, 100 episodes, seed 0; ``python -m benchmarks.expert_success
 --env-ids JacoLift,JacoStack,JacoClear --episodes 100 --out
-benchmarks/results/cpu_expert_success_jaco.json``; success = the final stage at the last step):
+benchmarks/results/cpu-2core/expert_success-jaco.json``; success = the final stage at the last step):
 
 ==========  =======  ==============================================
 task        success  highest stage reached (episodes per stage)

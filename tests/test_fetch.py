@@ -287,7 +287,7 @@ def test_native_agrees_with_mjx_jax_on_reach(envs):
     limit), 10 random steps from the same starts. Measured: 5e-4 after one step, 3.8e-3
     after ten (float32 MJX vs float64 MuJoCo on a stiff weld; the torso starts 3.7 cm
     inside its limit, as in the reference). Contact-rich tasks are measured in
-    benchmarks/NOTES.md (MJX-JAX compiles too slowly on this CPU for CI)."""
+    benchmarks/notes/backend_agreement.md (MJX-JAX compiles too slowly on this CPU for CI)."""
     native_env, jax_env = envs["FetchReach"], mjxrl.make("FetchReach", impl="jax")
     keys = jax.random.split(jax.random.PRNGKey(2), 4)
     actions = jax.random.uniform(jax.random.PRNGKey(3), (10, 4, 4), minval=-1.0, maxval=1.0)

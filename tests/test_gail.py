@@ -317,7 +317,7 @@ def test_visuomotor_replay_encodes_all_frames_at_once_and_matches_stepping():
     assert mean.shape == std.shape == (2, 5, 2)
 
 
-# Pure GAIL (no task reward) on FetchReach as it learnt (benchmarks/results/cpu_gail_fetch_reach_attempts.json:
+# Pure GAIL (no task reward) on FetchReach as it learnt (experiments/results/cpu-2core/gail_attempts/FetchReach.json:
 # seeds 0-3 reach eval success 1.0 by 300K steps, training success >= 0.8 from 115-140K); the paper's
 # discriminator training (5 steps at 1e-4, no penalty) did not learn it at any budget tried.
 GAIL_ONLY = {"lam": 1.0, "curriculum_eps": 0.5, "num_demos": 100,

@@ -1,7 +1,7 @@
 """Jaco scripted expert and demonstrations (native physics on the CPU, fixed seeds).
 
 Floors: the JacoLift expert reached the lift stage (and held it to the end) in 100 of
-100 episodes (seed 0, ``benchmarks/results/cpu_expert_success_jaco.json``), so 8
+100 episodes (seed 0, ``benchmarks/results/cpu-2core/expert_success-jaco.json``), so 8
 episodes with at least 7 lifting leave room for a ~10 % rate drop before failing.
 """
 

@@ -36,7 +36,7 @@ def _learn(ppo_over, steps, seeds):
     "ppo_over,steps,seeds",
     # default (minibatch) advantages: the seed spread at 700K steps is wide (some seeds only
     # start to learn there), so the MLP case runs three seeds vmapped and asserts on them
-    # together (measured returns: benchmarks/NOTES.md, the main job across the generic engine); the LSTM case on seed 0
+    # together (measured returns: benchmarks/notes/main_job.md); the LSTM case on seed 0
     [({}, 700_000, 3), ({"recurrent": True, "lstm_size": 32}, 1_200_000, 1),
      # slow: the pre-session-8 GAE timing, no longer the default; CI covers its update through
      # tests/test_gae.py (equal to the minibatch timing on the first step, different after)

@@ -73,10 +73,10 @@ class DDPGConfig:
     horizon: int = 10
     objective: Literal["q", "r+q", "final_q"] = "q"
     lbfgs_iterations: int = 20
-    lbfgs_linesearch_steps: int = 8  # evaluations per line search at most (benchmarks/NOTES.md ddpg_throughput)
+    lbfgs_linesearch_steps: int = 8  # evaluations per line search at most (benchmarks/notes/ddpg_throughput.md)
     # envs planned together (one vmap); 0: all of them. Under vmap the line search's loops run
     # to the slowest env's end, and on a CPU planning one env at a time is faster
-    # (benchmarks/NOTES.md ddpg_throughput)
+    # (benchmarks/notes/ddpg_throughput.md)
     plan_batch: int = 0
     demo_episodes: int = 0
     demos_file: str = ""
