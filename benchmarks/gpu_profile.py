@@ -17,7 +17,7 @@ Cases (``--cases``):
 
 Usage (device)::
 
-    python -m benchmarks.gpu_profile --out $OUT/gpu_profile.json --trace-dir $OUT/traces \\
+    python -m benchmarks.gpu_profile --trace-dir $OUT/traces \\
         --cases raw:while,raw:scan,ppo:scan,update:scan --set matmul_precision=high
 """
 

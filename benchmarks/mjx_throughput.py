@@ -7,7 +7,7 @@ with ``JAX_PLATFORMS=cpu`` (every core), from the same start states. Compile tim
 reported for both. The JSON is rewritten after every row, so a run cut short keeps
 what it measured.
 
-Usage (GPU machine; see benchmarks/run_gpu_fetch.sh)::
+Usage (GPU machine; as a suite: bash benchmarks/device.sh gpu-fetch-hand)::
 
     python -m benchmarks.mjx_throughput --env-ids FetchPush,FetchReach --envs 4096,16384 --out gpu_fetch.json
 """

@@ -11,7 +11,7 @@ scene and size in a subprocess, measured in the same run; ``agreement`` is the f
 of pixels whose geom id matches the reference's segmentation on 8 of the states.
 
     python -m benchmarks.render_throughput
-    (GPU: bash benchmarks/run_gpu_render.sh)
+    (GPU: bash benchmarks/device.sh gpu-render)
 """
 
 from __future__ import annotations
