@@ -63,6 +63,7 @@ class Suite:
     description: str
     machine: str
     steps: tuple[Step, ...]
+    device_tag: str | None = None  # the results folder when the device's own name would mislead (host-cpu)
 
 
 def _b(name: str, *args: str, **kw) -> Step:
@@ -105,7 +106,7 @@ SUITES: dict[str, Suite] = {
         _b("native_throughput", timeout=300, env=(("JAX_PLATFORMS", "cpu"),), takes_set=False),
         _b("train_throughput", "--impl", "native", "--raw-envs", "", "--ppo-envs", "1024", variant="native", timeout=260,
            env=(("JAX_PLATFORMS", "cpu"),)),
-    )),
+    ), device_tag="host-cpu"),
     "gpu-train": Suite("PPO at 2048 envs and raw stepping against the anchor (one device call)", "gpu", (
         _b("train_throughput", "--ppo-envs", "2048", "--raw-envs", "2048,8192", "--raw-steps", "200", "--ppo-chunks", "3",
            "--anchor-evals", "3", *GPU_OURS, timeout=590),
@@ -178,7 +179,7 @@ def commands(suite: Suite, args: argparse.Namespace) -> list[tuple[Step, list[st
     unknown = [s for s in only if s not in known]
     if unknown:
         raise SystemExit(f"unknown step(s) {unknown}; this suite's: {', '.join(s.name for s in suite.steps)}")
-    tag = args.device_tag
+    tag = args.device_tag or suite.device_tag
     out = []
     for step in suite.steps:
         if only and step.name not in only and step.module.rsplit(".", 1)[-1] not in only:
@@ -187,7 +188,8 @@ def commands(suite: Suite, args: argparse.Namespace) -> list[tuple[Step, list[st
         variant = "-".join(v for v in (step.variant, args.variant) if v)
         if step.experiment:
             root = pathlib.Path(args.results) if args.results else EXPERIMENT_RESULTS
-            cmd += ["--out", str(root / (tag or common.device_tag()))]
+            tag = tag or _device_tag()
+            cmd += ["--out", str(root / tag)]
             if step.module.endswith(("time_to_return", "main_job")) and variant:
                 cmd += ["--variant", variant]
         elif variant:
@@ -204,6 +206,13 @@ def commands(suite: Suite, args: argparse.Namespace) -> list[tuple[Step, list[st
             env[common.DEVICE_TAG_ENV] = tag
         out.append((step, cmd, env))
     return out
+
+
+def _device_tag() -> str:
+    # in a child process: the runner itself never starts a JAX backend (it would hold the GPU beside the steps)
+    code = "from benchmarks.common import device_tag; print(device_tag())"
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=common.ROOT, check=True)
+    return res.stdout.strip().splitlines()[-1]
 
 
 def list_suites() -> None:

@@ -120,15 +120,27 @@ def write_rows(path: str | os.PathLike, rows: list[dict[str, Any]], **fields: An
     add keys to the header (a benchmark's settings).
     """
     path = pathlib.Path(path)
-    name = path.stem.split("-", 1)
+    benchmark, variant = _names(path)
     dev = device_name()
-    payload = {"benchmark": name[0], "variant": name[1] if len(name) > 1 else "", "commit": source_commit(),
+    payload = {"benchmark": benchmark, "variant": variant, "commit": source_commit(),
                "command": command(), "device": dev, "device_tag": os.environ.get(DEVICE_TAG_ENV) or device_tag(dev),
                "versions": versions(), **fields, "rows": rows}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(payload, indent=2, default=str) + "\n")
     os.replace(tmp, path)
+
+
+def _names(path: pathlib.Path) -> tuple[str, str]:
+    """(benchmark, variant) of a result file: the running ``benchmarks.<name>`` module and what the file's
+    name adds to it (an ``--out`` name that does not start with the module's is the variant whole)."""
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    module = spec.name if spec is not None else ""
+    bench = module.rsplit(".", 1)[-1] if module.startswith("benchmarks.") else path.stem.split("-", 1)[0]
+    stem = path.stem
+    if stem == bench:
+        return bench, ""
+    return bench, stem[len(bench) + 1:] if stem.startswith(bench + "-") else stem
 
 
 def read_rows(path: str | os.PathLike) -> list[dict[str, Any]]:
