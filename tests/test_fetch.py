@@ -115,7 +115,7 @@ def test_reward_and_success_at_threshold(envs):
     assert float(env.compute_reward(inside, goal)) == 0.0 and float(env.is_success(inside, goal)) == 1.0
     assert float(env.compute_reward(outside, goal)) == -1.0 and float(env.is_success(outside, goal)) == 0.0
     assert float(dense.compute_reward(outside, goal)) == pytest.approx(-0.0501)
-    with pytest.raises(ValueError, match="reward_type.*sparse, dense"):
+    with pytest.raises(ValueError, match="reward_type.*'sparse', 'dense'"):
         mjxrl.make("FetchPush", reward_type="shaped")
 
 
@@ -212,8 +212,11 @@ def test_demos_round_trip_and_errors(tmp_path, envs, reach_demos):
     np.testing.assert_array_equal(back.start["qpos"], data.start["qpos"])
     with pytest.raises(ValueError, match="holds FetchReach demos, not FetchPush"):
         demos.load(path, env_id="FetchPush")
+    with pytest.raises(ValueError, match="holds FetchReach demos, not FetchPush"):
+        demos.load(path, env=envs["FetchPush"])  # the env's own id
+    mislabelled = demos.save(dataclasses.replace(data, env_id="FetchPush"), tmp_path / "mislabelled.npz")
     with pytest.raises(ValueError, match="observation '(object|observation|state)' has shape"):
-        demos.load(path, env=envs["FetchPush"])
+        demos.load(mislabelled, env=envs["FetchPush"])
     with pytest.raises(FileNotFoundError, match="mjxrl demos collect"):
         demos.load(tmp_path / "missing.npz")
     bad = tmp_path / "bad.npz"

@@ -104,7 +104,7 @@ def test_compute_reward_sparse_and_dense():
 def test_reward_type_is_a_typed_literal():
     with pytest.raises(ValueError, match="'sparse', 'dense'"):
         config_lib.replace(PointGoalConfig(), {"reward_type": "shaped"})
-    with pytest.raises(ValueError, match="valid: sparse, dense"):
+    with pytest.raises(ValueError, match="valid: 'sparse', 'dense'"):
         PointGoalConfig(reward_type="shaped").validate()
     assert goal.REWARD_TYPES == ("sparse", "dense")
     assert fetch.REWARD_TYPES == shadow_hand.REWARD_TYPES == goal.REWARD_TYPES

@@ -73,7 +73,7 @@ def test_threshold_on_the_whole_15d_norm(env):
     assert float(env.is_success(close, goal)) == 1.0 and float(env.compute_reward(close, goal)) == 0.0
     dense = mjxrl.make("HandReach", impl="native", reward_type="dense")
     assert float(dense.compute_reward(spread, goal)) == pytest.approx(-0.008 * np.sqrt(2), rel=1e-6)
-    with pytest.raises(ValueError, match="valid: sparse, dense"):
+    with pytest.raises(ValueError, match="valid: 'sparse', 'dense'"):
         mjxrl.make("HandReach", reward_type="shaped")
 
 
