@@ -104,12 +104,12 @@ SUITES: dict[str, Suite] = {
     )),
     "host-cpu": Suite("the native backend on the GPU machine's CPU cores (JAX on the CPU)", "gpu", (
         _b("native_throughput", timeout=300, env=(("JAX_PLATFORMS", "cpu"),), takes_set=False),
-        _b("train_throughput", "--impl", "native", "--raw-envs", "", "--ppo-envs", "1024", variant="native", timeout=260,
-           env=(("JAX_PLATFORMS", "cpu"),)),
+        _b("train_throughput", "--impl", "native", "--raw-envs", "", "--ppo-envs", "1024", variant="native",
+           timeout=260, env=(("JAX_PLATFORMS", "cpu"),)),
     ), device_tag="host-cpu"),
     "gpu-train": Suite("PPO at 2048 envs and raw stepping against the anchor (one device call)", "gpu", (
-        _b("train_throughput", "--ppo-envs", "2048", "--raw-envs", "2048,8192", "--raw-steps", "200", "--ppo-chunks", "3",
-           "--anchor-evals", "3", *GPU_OURS, timeout=590),
+        _b("train_throughput", "--ppo-envs", "2048", "--raw-envs", "2048,8192", "--raw-steps", "200",
+           "--ppo-chunks", "3", "--anchor-evals", "3", *GPU_OURS, timeout=590),
     )),
     "gpu-scaling": Suite("raw stepping where the card saturates, then time to the first update (one call)", "gpu", (
         _b("train_throughput", "--no-anchor", "--ppo-envs", "", "--raw-envs", "32768,65536,16384", "--raw-steps", "200",
@@ -131,8 +131,10 @@ SUITES: dict[str, Suite] = {
         *(_b("train_throughput", "--no-anchor", "--raw-envs", "", "--ppo-envs", "2048", "--ppo-chunks", "2",
              "--set", "ppo.matmul_precision=high", "--set", "env.ls_iterations=4", *pool, variant=f"xla_{name}",
              env=env)
-          for name, pool, env in (("ppo_pool_cmdbuf", ("--set", "train.reset_pool=4"), (("XLA_FLAGS", COMMAND_BUFFERS),)),
-                                  ("ppo_pool", ("--set", "train.reset_pool=4"), ()), ("ppo_base", (), ()))),
+          for name, pool, env in (
+              ("ppo_pool_cmdbuf", ("--set", "train.reset_pool=4"), (("XLA_FLAGS", COMMAND_BUFFERS),)),
+              ("ppo_pool", ("--set", "train.reset_pool=4"), ()),
+              ("ppo_base", (), ()))),
     )),
     "gpu-physics": Suite("where a step and a PPO iteration go: profiles, then the solver-settings sweep", "gpu", (
         _b("gpu_profile", "--trace-dir", "/tmp/mjxrl-traces", "--cases", "raw:while,raw:scan,raw:unrolled,ppo:scan",
@@ -163,7 +165,8 @@ SUITES: dict[str, Suite] = {
     "gpu-learning": Suite("mjxrl PPO with Playground's config for 20M env steps over 3 seeds", "gpu", (
         _x("time_to_return", "--playground-config", "--num-envs", "2048", "--target", "1e9", "--max-steps", "20000000",
            "--eval-every", "5", "--seeds", "0,1,2", "--no-anchor", *GPU_OURS, variant="20m", timeout=590,
-           env=(("JAX_COMPILATION_CACHE_DIR", "/tmp/mjxrl-jax-cache"), ("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0"))),
+           env=(("JAX_COMPILATION_CACHE_DIR", "/tmp/mjxrl-jax-cache"),
+                ("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0"))),
     )),
     "gpu-experiments": Suite("adversarial-exploration fig2 on FetchReach (run folders stay on the machine)", "gpu", (
         _x("adversarial_exploration", "fig2", "--tasks", "FetchReach", "--runs", "/tmp/aae_runs", timeout=590,
@@ -230,7 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("extra", nargs="*", help="after --: more arguments for every step")
     p.add_argument("--list", action="store_true", help="print the suites and their steps")
     p.add_argument("--only", default="", help="comma-separated steps (benchmark or benchmark-variant)")
-    p.add_argument("--device-tag", default=None, help="results folder name (default: from the device: cpu-2core, h100, ...)")
+    p.add_argument("--device-tag", default=None,
+                   help="results folder name (default: from the device: cpu-2core, h100, ...)")
     p.add_argument("--results", default=None, help="results root (default benchmarks/results; on the device: $OUT)")
     p.add_argument("--variant", default="", help="appended to every step's result name (a run with other settings)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",

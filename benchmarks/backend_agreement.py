@@ -11,13 +11,13 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 
 import jax
 import numpy as np
 
-from benchmarks.common import add_output_arguments, device_name, output_path, versions, write_rows
+from benchmarks.common import (add_env_set_argument, add_output_arguments, device_name, output_path, parse_env_sets,
+                               versions, write_rows)
 import mjxrl
 
 
@@ -40,17 +40,19 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--env-ids", default="FetchReach,FetchPush,FetchPickAndPlace,FetchSlide")
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--envs", type=int, default=4)
+    add_env_set_argument(p)
     args = p.parse_args(argv)
     args.out = output_path(args, "backend_agreement")
-    base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.backend_agreement"] + sys.argv[1:])}
+    base = {"device": device_name(), "versions": versions()}
     keys = jax.random.split(jax.random.PRNGKey(0), args.envs)
+    env_over = parse_env_sets(args.set)
     rows = []
     for env_id in args.env_ids.split(","):
-        native_env = mjxrl.make(env_id, impl="native")
+        native_env = mjxrl.make(env_id, impl="native", **env_over)
         shape = (args.steps, args.envs, native_env.action_size)
         actions = jax.random.uniform(jax.random.PRNGKey(1), shape, minval=-1.0, maxval=1.0)
         native_obs, _ = observations(native_env, keys, actions)
-        jax_obs, compile_s = observations(mjxrl.make(env_id, impl="jax"), keys, actions)
+        jax_obs, compile_s = observations(mjxrl.make(env_id, impl="jax", **env_over), keys, actions)
         diff = np.abs(native_obs - jax_obs)
         per_step = diff.max(axis=(1, 2))
         rows.append(dict(base, env_id=env_id, num_envs=args.envs, steps=args.steps, jax_compile_s=compile_s,

@@ -100,9 +100,11 @@ def result_path(benchmark: str, variant: str = "", tag: str | None = None, root:
 def add_output_arguments(p: argparse.ArgumentParser) -> None:
     """``--out`` (an explicit file), or ``--variant`` / ``--device-tag`` / ``--results`` that place it
     at :func:`result_path`."""
-    p.add_argument("--out", default=None, help="JSON file to write (default: <results>/<device-tag>/<benchmark>[-<variant>].json)")
+    p.add_argument("--out", default=None,
+                   help="JSON file to write (default: <results>/<device-tag>/<benchmark>[-<variant>].json)")
     p.add_argument("--variant", default="", help="suffix of the result file's name (what differs from the default run)")
-    p.add_argument("--device-tag", default=None, help="results folder name (default: from the device, e.g. cpu-2core, h100)")
+    p.add_argument("--device-tag", default=None,
+                   help="results folder name (default: from the device, e.g. cpu-2core, h100)")
     p.add_argument("--results", default=None, help="results root (default benchmarks/results)")
 
 
@@ -168,6 +170,12 @@ def parse_sets(args: argparse.Namespace, algo: str = "ppo") -> dict[str, dict[st
     sets += [f"env.{kv}" for kv in getattr(args, "env_set", []) or []]
     sets += [f"train.{kv}" for kv in getattr(args, "train_set", []) or []]
     return run_config.parse_set(sets, algo)
+
+
+def add_env_set_argument(p: argparse.ArgumentParser) -> None:
+    """``--set [env.]key=value`` for a benchmark that builds envs only (read by :func:`parse_env_sets`)."""
+    p.add_argument("--set", action="append", default=[], metavar="[env.]KEY=VALUE",
+                   help="env config override for every env, as `mjxrl train --set env.KEY=VALUE` (repeatable)")
 
 
 def parse_env_sets(pairs: list[str]) -> dict[str, str]:

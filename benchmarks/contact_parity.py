@@ -26,7 +26,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from benchmarks.common import add_output_arguments, parse_env_sets, device_name, output_path, source_commit, versions, write_rows
+from benchmarks.common import (add_output_arguments, parse_env_sets, device_name, output_path, source_commit, versions,
+                               write_rows)
 import mjxrl
 from mjxrl import experts, physics
 

@@ -31,7 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from benchmarks.common import add_output_arguments, device_name, median_time as _median_time, output_path, source_commit, versions, write_rows
+from benchmarks.common import (add_output_arguments, device_name, median_time as _median_time, output_path,
+                               source_commit, versions, write_rows)
 from mjxrl import nets, program
 from mjxrl.algos import ddpg
 from mjxrl.algos.ddpg import noise

@@ -14,7 +14,6 @@ observations run without them (state only) unless ``--set pixels=true``.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 
 import dataclasses
@@ -39,7 +38,7 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     args.out = output_path(args, "expert_success")
     overrides = parse_env_sets(args.set)
-    base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.expert_success"] + sys.argv[1:])}
+    base = {"device": device_name(), "versions": versions()}
     rows = []
     print(f"{'env':>18} {'episodes':>9} {'success':>8} {'max stage':>9} {'seconds':>8}")
     for env_id in args.env_ids.split(","):

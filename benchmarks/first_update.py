@@ -12,7 +12,8 @@ spawned. Variants:
     (XLA splits the LLVM module and compiles the parts on all cores; off by default);
   * ``cold_fast``: both of the above.
 
-    python -m benchmarks.first_update [--set SECTION.KEY=VALUE ...]    # on the GPU: bash benchmarks/device.sh gpu-scaling
+    python -m benchmarks.first_update [--set SECTION.KEY=VALUE ...]
+    bash benchmarks/device.sh gpu-scaling    # on the GPU machine
 """
 
 from __future__ import annotations

@@ -34,8 +34,8 @@ from typing import Any
 
 import jax
 
-from benchmarks.common import (add_output_arguments, add_set_arguments, block, device_name, output_path, parse_sets, versions,
-                               write_rows)
+from benchmarks.common import (add_output_arguments, add_set_arguments, block, device_name, output_path, parse_sets,
+                               versions, write_rows)
 from benchmarks.presets import PLAYGROUND_PPO, fit_batch
 from benchmarks.train_throughput import compiled_chunk, raw_step_runner
 from mjxrl import config as config_lib
@@ -118,7 +118,8 @@ def profile_ppo(loop: str, num_envs: int, ppo_over: dict[str, Any], trace_dir: s
     setup, state, chunk, compile_s = compiled_chunk(num_envs, ppo_cfg, env_over={**env_over, "solver_loop": loop},
                                                     train_over=train_over)
     if update_only:
-        return _profile_update(setup, block(chunk(state))[0], trace_dir, dict(ppo_overrides=ppo_over, chunk_compile_s=compile_s))
+        extra = dict(ppo_overrides=ppo_over, chunk_compile_s=compile_s)
+        return _profile_update(setup, block(chunk(state))[0], trace_dir, extra)
     box = [block(chunk(state))[0]]
 
     def once():

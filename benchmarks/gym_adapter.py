@@ -22,7 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import add_output_arguments, device_name, output_path, source_commit, versions, write_rows
+from benchmarks.common import (add_env_set_argument, add_output_arguments, device_name, output_path, parse_env_sets,
+                               source_commit, versions, write_rows)
 import mjxrl
 import mjxrl.gym as mjxrl_gym
 from mjxrl import wrappers
@@ -58,6 +59,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--step-budget", type=int, default=65536, help="env steps per side per round")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--impl", default="auto", help="physics backend (auto: native on a CPU)")
+    add_env_set_argument(p)
     args = p.parse_args(argv)
     args.out = output_path(args, "gym_adapter")
     jax.config.update("jax_default_matmul_precision", "float32")
@@ -68,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"device: {base['device']}")
     print(f"{'env':>14} {'envs':>6} {'VecEnv (jit)':>14} {'gym adapter':>12} {'ratio':>6}")
     for env_id in args.env_ids.split(","):
-        env = mjxrl.make(env_id, impl=args.impl)
+        env = mjxrl.make(env_id, impl=args.impl, **parse_env_sets(args.set))
         for n in (int(x) for x in args.envs.split(",")):
             steps = max(8, args.step_budget // n)
             vec, envs = wrappers.VecEnv(env, n), mjxrl_gym.VectorEnv(env, n)

@@ -1,4 +1,5 @@
-"""Where a native env step's time goes beyond ``Batch.step`` (the bound on native/bare: benchmarks/notes/native_overhead.md).
+"""Where a native env step's time goes beyond ``Batch.step`` (the bound on native/bare:
+benchmarks/notes/native_overhead.md).
 
 For each env count, three timings of ``jit(scan(vmap(env.step)))`` on CheetahRun (random actions):
 

@@ -23,7 +23,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from typing import Any
 
@@ -33,7 +32,8 @@ import numpy as np
 from mujoco import batch as mj_batch
 
 import mjxrl
-from benchmarks.common import add_output_arguments, device_name, output_path, start_states, versions, write_rows
+from benchmarks.common import (add_env_set_argument, add_output_arguments, device_name, output_path, parse_env_sets,
+                               start_states, versions, write_rows)
 from benchmarks.train_throughput import raw_step_runner
 from mjxrl import native, physics
 
@@ -175,8 +175,10 @@ def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: b
 def _print_row(r: dict[str, Any]) -> None:
     jax_cols = (f"{r['jax_steps_per_s']:>10,.0f} {r['ratio_vs_jax']:>7.1f}x" if "jax_steps_per_s" in r
                 else f"{'-':>10} {'-':>8}")
-    print(f"{r['env_id']:>18} {r['num_envs']:>6} {r['threads']:>4} {r['ours_steps_per_s']:>11,.0f} {r['reference_steps_per_s']:>11,.0f} "
-          f"{r['ratio']:>6.2f}x {r['persistent_vs_reference']:>8.2f}x {r['reference_vel_vs_reference']:>8.2f}x {r['reference_vel_steps_per_s']:>11,.0f} {r['ratio_vs_reference_vel']:>6.2f}x {jax_cols}",
+    print(f"{r['env_id']:>18} {r['num_envs']:>6} {r['threads']:>4} {r['ours_steps_per_s']:>11,.0f} "
+          f"{r['reference_steps_per_s']:>11,.0f} {r['ratio']:>6.2f}x {r['persistent_vs_reference']:>8.2f}x "
+          f"{r['reference_vel_vs_reference']:>8.2f}x {r['reference_vel_steps_per_s']:>11,.0f} "
+          f"{r['ratio_vs_reference_vel']:>6.2f}x {jax_cols}",
           flush=True)
 
 
@@ -185,21 +187,26 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_output_arguments(p)
     p.add_argument("--envs", default="256,1024,4096")
-    p.add_argument("--env-ids", default="CheetahRun", help="comma-separated env ids (e.g. FetchReach,FetchPush,FetchPickAndPlace,FetchSlide)")
+    p.add_argument("--env-ids", default="CheetahRun",
+                   help="comma-separated env ids (e.g. FetchReach,FetchPush,FetchPickAndPlace,FetchSlide)")
     p.add_argument("--threads", type=int, default=0, help="0: every available core")
     p.add_argument("--steps", type=int, default=300, help="timed steps per native/bare measurement")
     p.add_argument("--jax-steps", type=int, default=50, help="timed steps per MJX-JAX measurement")
     p.add_argument("--no-jax", action="store_true", help="skip the MJX-JAX column")
     p.add_argument("--rounds", type=int, default=4, help="alternating timing rounds per row")
+    add_env_set_argument(p)
     args = p.parse_args(argv)
     args.out = output_path(args, "native_throughput")
-    base = {"device": device_name(), "versions": versions(), "command": " ".join(["python -m benchmarks.native_throughput"] + sys.argv[1:])}
+    base = {"device": device_name(), "versions": versions()}
     print(f"device: {base['device']}")
-    print(f"{'env':>18} {'envs':>6} {'thr':>4} {'native':>11} {'bare':>11} {'ratio':>7} {'pers/bare':>9} {'vel/bare':>9} {'bare+vel':>11} {'ratio':>7} {'mjx-jax':>10} {'native/jax':>8}")
+    print(f"{'env':>18} {'envs':>6} {'thr':>4} {'native':>11} {'bare':>11} {'ratio':>7} {'pers/bare':>9} {'vel/bare':>9} "
+          f"{'bare+vel':>11} {'ratio':>7} {'mjx-jax':>10} {'native/jax':>8}")
     rows = []
     for env_id in [e for e in args.env_ids.split(",") if e]:
         for n in [int(x) for x in args.envs.split(",") if x]:
-            rows.append(dict(base, **measure(n, args.steps, args.jax_steps, args.threads, not args.no_jax, args.rounds, env_id)))
+            row = measure(n, args.steps, args.jax_steps, args.threads, not args.no_jax, args.rounds, env_id,
+                          env_over=parse_env_sets(args.set))
+            rows.append(dict(base, **row))
             _print_row(rows[-1])
             write_rows(args.out, rows)
     print(f"wrote {args.out}")

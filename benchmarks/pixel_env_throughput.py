@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from typing import Any
 
@@ -37,7 +36,8 @@ import jax
 import mujoco
 import numpy as np
 
-from benchmarks.common import add_output_arguments, device_name, output_path, source_commit, start_states, versions, write_rows
+from benchmarks.common import (add_output_arguments, device_name, output_path, source_commit, start_states, versions,
+                               write_rows)
 from benchmarks.train_throughput import raw_step_runner
 from mjxrl import core, native, physics
 from mjxrl.render_reference import reference_frames
@@ -124,7 +124,8 @@ def env_row(env_id: str, num_envs: int, steps: int, impl: str, rounds: int, thre
         ref = 1.0 / (1.0 / np.asarray(rates["bare_physics"]) + 1.0 / row["reference_frames_per_s"])
         row["reference_steps_per_s"] = float(np.median(ref))
         row["ratio"] = float(np.median(np.asarray(rates["pixels"]) / ref))
-        row["physics_vs_bare_physics"] = float(np.median(np.asarray(rates["physics"]) / np.asarray(rates["bare_physics"])))
+        physics, bare = np.asarray(rates["physics"]), np.asarray(rates["bare_physics"])
+        row["physics_vs_bare_physics"] = float(np.median(physics / bare))
     return row
 
 
@@ -183,8 +184,8 @@ def main(argv: list[str] | None = None) -> None:
     for env_id in args.env_ids.split(","):
         if env_id not in CAMERAS:
             raise SystemExit(f"unknown env {env_id!r}; valid: {', '.join(CAMERAS)}")
-    base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(), "commit": source_commit(),
-            "command": " ".join(["python -m benchmarks.pixel_env_throughput"] + (sys.argv[1:] if argv is None else argv))}
+    base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(),
+            "commit": source_commit()}
     print(f"device: {base['device']}  cores: {os.cpu_count()}", flush=True)
     rows: list[dict[str, Any]] = []
     if "CheetahRunPixels" in args.env_ids.split(",") and not args.no_returns:

@@ -25,7 +25,8 @@ from typing import Any
 import jax
 import numpy as np
 
-from benchmarks.common import add_output_arguments, device_name, output_path, versions, write_rows
+from benchmarks.common import (add_env_set_argument, add_output_arguments, device_name, output_path, parse_env_sets,
+                               versions, write_rows)
 import mjxrl
 
 
@@ -59,14 +60,16 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--envs", type=int, default=32)
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--mjx", action="store_true", help="also time MJX-JAX on the default device")
+    add_env_set_argument(p)
     args = p.parse_args(argv)
     args.out = output_path(args, "solver_settings")
     pairs = [_setting(s) for s in args.settings.split(",")]
     base = {"device": device_name(), "versions": versions(), "env_id": args.env_id,
             "command": " ".join(["python -m benchmarks.solver_settings"] + sys.argv[1:])}
     keys = jax.random.split(jax.random.PRNGKey(0), args.envs)
+    env_over = parse_env_sets(args.set)
     native_here = jax.default_backend() == "cpu"
-    size = mjxrl.make(args.env_id, impl="jax" if not native_here else "native").action_size
+    size = mjxrl.make(args.env_id, impl="jax" if not native_here else "native", **env_over).action_size
     actions = jax.random.uniform(jax.random.PRNGKey(1), (args.steps, args.envs, size), minval=-1.0, maxval=1.0)
     # deviations come from native float64 on a CPU; on an accelerator (no native backend) from MJX's float32
     base["deviation_from"] = "native" if native_here else "mjx"
@@ -79,10 +82,11 @@ def main(argv: list[str] | None = None) -> None:
         row = dict(base, iterations=it, ls_iterations=ls, solver_loop=loop)
         solver = dict(solver_iterations=it, ls_iterations=ls)
         if native_here:
-            qpos, row["native_steps_per_s"] = trajectory(mjxrl.make(args.env_id, impl="native", **solver), keys, actions)
+            native_env = mjxrl.make(args.env_id, impl="native", **env_over, **solver)
+            qpos, row["native_steps_per_s"] = trajectory(native_env, keys, actions)
         if args.mjx or not native_here:
             mjx_qpos, row["mjx_steps_per_s"] = trajectory(
-                mjxrl.make(args.env_id, impl="jax", solver_loop=loop, **solver), keys, actions)
+                mjxrl.make(args.env_id, impl="jax", **{**env_over, "solver_loop": loop}, **solver), keys, actions)
             qpos = qpos if native_here else mjx_qpos
         reference = qpos if reference is None else reference
         dev = np.abs(qpos - reference).max(axis=-1)  # (T, K)

@@ -18,7 +18,8 @@ Usage (the result goes to ``benchmarks/results/<device>/train_throughput[-<varia
     python -m benchmarks.train_throughput
     python -m benchmarks.train_throughput --raw-envs 256,1024,4096,16384 --ppo-envs 2048 --variant wide
     # another env (no anchor exists): its training rate against its own raw-step rate
-    python -m benchmarks.train_throughput --env-id FetchPush --no-anchor --ppo-envs 2048 --raw-envs 2048 --variant FetchPush
+    python -m benchmarks.train_throughput --env-id FetchPush --no-anchor --ppo-envs 2048 --raw-envs 2048 \
+        --variant FetchPush
 """
 
 from __future__ import annotations
@@ -36,8 +37,8 @@ from benchmarks.presets import as_dict, fit_batch, preset, to_brax
 from mjxrl import loops
 from mjxrl.algos.ppo import PPOConfig
 
-def raw_step_runner(num_envs: int, steps: int, impl: str = "jax", threads: int = 0, seed: int = 0, env_id: str = "CheetahRun",
-                    env_over: dict[str, Any] | None = None):
+def raw_step_runner(num_envs: int, steps: int, impl: str = "jax", threads: int = 0, seed: int = 0,
+                    env_id: str = "CheetahRun", env_over: dict[str, Any] | None = None):
     """A timed runner of ``jit(scan(vmap(env.step)))`` with random actions, and its compile time.
 
     Each call of the runner continues from where the last one stopped and returns its wall time.

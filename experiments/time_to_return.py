@@ -111,7 +111,8 @@ def write(out: pathlib.Path, name: str, payload: dict[str, Any]) -> pathlib.Path
         curves["ours"] = payload["ours"]["curve"]
     if payload.get("anchor"):
         curves["anchor"] = payload["anchor"]["curve"]
-    runs = {k: {"samples": [c[0] for c in v], "mean": [c[2] for c in v], "ci95": [0.0] * len(v)} for k, v in curves.items() if v}
+    runs = {k: {"samples": [c[0] for c in v], "mean": [c[2] for c in v], "ci95": [0.0] * len(v)}
+            for k, v in curves.items() if v}
     if runs:
         common.plot_curves(folder / f"{name}.png", f"CheetahRun: eval return ({name})", runs, xlabel="wall seconds",
                            ylabel="eval return", ylim=None)
@@ -133,14 +134,15 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-anchor", action="store_true")
     p.add_argument("--seeds", default="0", help="ours: comma-separated seeds, one training run each")
     p.add_argument("--playground-config", action="store_true",
-                   help="Playground's CheetahRun PPO config on both sides (the GPU comparison) instead of the CPU-sized one")
+                   help="Playground's CheetahRun PPO config on both sides (the GPU comparison), not the CPU-sized one")
     # ppo.* applies to both sides, env.* and train.* (reset_pool, ...) to ours only
     add_set_arguments(p)
     args = p.parse_args(argv)
     out = pathlib.Path(args.out) if args.out else RESULTS / device_tag()
     name = "CheetahRun" + (f"-{args.variant}" if args.variant else "")
     sets = parse_sets(args)
-    ppo_cfg = config_lib.replace(fit_batch(preset(not args.playground_config), args.num_envs), sets["learner"], what="ppo")
+    ppo_cfg = fit_batch(preset(not args.playground_config), args.num_envs)
+    ppo_cfg = config_lib.replace(ppo_cfg, sets["learner"], what="ppo")
     base = {**common.meta("experiments.time_to_return", "time_to_return", "CheetahRun", len(args.seeds.split(",")),
                           quick=False),
             "commit": source_commit(), "versions": versions(), "num_envs": args.num_envs, "target": args.target,
@@ -150,9 +152,9 @@ def main(argv: list[str] | None = None) -> None:
     seeds = [int(x) for x in args.seeds.split(",")]
     runs = []
     for seed in seeds:
-        runs.append(dict(ours_time_to_return(args.target, args.num_envs, args.max_steps, args.eval_every, ppo_cfg, args.impl,
-                                             seed, sets["env"], sets["train"]),
-                         seed=seed))
+        run = ours_time_to_return(args.target, args.num_envs, args.max_steps, args.eval_every, ppo_cfg, args.impl, seed,
+                                  sets["env"], sets["train"])
+        runs.append(dict(run, seed=seed))
         write(out, name, dict(base, kind="time_to_return", complete=False, ours_seeds=runs))
     ours = runs[0]
     row = dict(base, kind="time_to_return", impl=ours["config"]["impl"], ours=ours)
