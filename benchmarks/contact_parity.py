@@ -105,7 +105,8 @@ def main(argv: list[str] | None = None) -> None:
     gap = np.abs(z_mjx - z_native) * 1e3
     first = int(np.argmax(gap > 1.0)) if (gap > 1.0).any() else None
     row = {"device": device_name(), "versions": versions(), "commit": source_commit(), "command": command,
-           "env_id": args.env_id, "overrides": overrides, "geom": args.geom, "steps": len(qpos), "steps_with_differing_contacts": differing,
+           "env_id": args.env_id, "overrides": overrides, "geom": args.geom, "steps": len(qpos),
+           "steps_with_differing_contacts": differing,
            "height_gap_max_mm": float(gap.max()), "height_gap_first_step_over_1mm": first,
            "height_gap_mm": [round(float(g), 3) for g in gap], "per_step": steps}
     write_rows(args.out, [row])

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import functools
 import os
-import sys
 from typing import Any
 
 import jax
@@ -98,7 +97,8 @@ def update_row(obs_size: int, grad_steps: int, batch: int) -> dict[str, Any]:
     return {"kind": "update", "obs_size": obs_size, "grad_steps": grad_steps, "batch": batch, "hidden": "400-300",
             "ours_grad_steps_per_s": ours, "reference_grad_steps_per_s": bare,
             "ratio": float(np.median(np.asarray(rounds["ours"]) / np.asarray(rounds["bare"]))),
-            "reference": "the same DDPG step written directly (flax MLPs, optax.adam, lax.scan)", "rates_per_round": rounds}
+            "reference": "the same DDPG step written directly (flax MLPs, optax.adam, lax.scan)",
+            "rates_per_round": rounds}
 
 
 def explore_row(num_envs: int, horizon: int, iterations: int = 20, linesearch_steps: int = 8,
@@ -123,7 +123,8 @@ def explore_row(num_envs: int, horizon: int, iterations: int = 20, linesearch_st
     explore_fn = jax.jit(lambda p, zs: jax.lax.map(lambda z: plan(p, z), zs, batch_size=plan_batch or num_envs))
     explore = functools.partial(explore_fn, (pa, pc, pd))
     decay, scale = noise.ou_coefficients(0.15, 0.5, 1e-2)
-    ou = jax.jit(lambda z, x, key: jnp.clip(jax.vmap(actor)(z) + decay * x + scale * jax.random.normal(key, x.shape), -1, 1))
+    ou = jax.jit(lambda z, x, key: jnp.clip(jax.vmap(actor)(z) + decay * x + scale * jax.random.normal(key, x.shape),
+                                            -1, 1))
     x0 = jnp.zeros((num_envs, ACTION_SIZE))
     rounds = {"trajopt": [], "ou": []}
     for _ in range(3):
@@ -142,12 +143,14 @@ def explore_row(num_envs: int, horizon: int, iterations: int = 20, linesearch_st
 
 def _print(r: dict[str, Any]) -> None:
     if r["kind"] == "update":
-        print(f"update  obs {r['obs_size']:>3}  batch {r['batch']}  ours {r['ours_grad_steps_per_s']:>8,.0f} grad steps/s  "
+        print(f"update  obs {r['obs_size']:>3}  batch {r['batch']}  "
+              f"ours {r['ours_grad_steps_per_s']:>8,.0f} grad steps/s  "
               f"bare {r['reference_grad_steps_per_s']:>8,.0f}  ({r['ratio']:.2f}x)", flush=True)
     else:
         print(f"explore {r['num_envs']:>4} envs  H {r['horizon']:>2}  trajopt {r['trajopt_ms']:>8.1f} ms  "
-              f"actor+OU {r['reference_ou_ms']:>6.2f} ms  ({r['ratio']:,.0f}x)  {r['trajopt_actions_per_s']:,.0f} actions/s  "
-              f"line search <= {r['linesearch_steps']}  plan batch {r['plan_batch']}  f_Q gain {r['mean_objective_gain']:.3f}",
+              f"actor+OU {r['reference_ou_ms']:>6.2f} ms  ({r['ratio']:,.0f}x)  "
+              f"{r['trajopt_actions_per_s']:,.0f} actions/s  line search <= {r['linesearch_steps']}  "
+              f"plan batch {r['plan_batch']}  f_Q gain {r['mean_objective_gain']:.3f}",
               flush=True)
 
 
@@ -163,8 +166,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--plan-batches", default="0,1", help="envs planned per vmap (0: all) in the exploration rows")
     args = p.parse_args(argv)
     args.out = output_path(args, "ddpg_throughput")
-    base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(), "commit": source_commit(),
-            "command": " ".join(["python -m benchmarks.ddpg_throughput"] + (sys.argv[1:] if argv is None else argv))}
+    base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(),
+            "commit": source_commit()}
     print(f"device: {base['device']}  cores: {os.cpu_count()}", flush=True)
     rows: list[dict[str, Any]] = []
 

@@ -109,7 +109,8 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--impl", default="auto")
     p.add_argument("--variants", default="stepped;method=adversarial;model.sample=episodes;model.scan_unroll=5",
-                   help="';'-separated variants, each ','-separated exploration.* overrides; the first is the reference")
+                   help="';'-separated variants, each ','-separated exploration.* overrides; the first is the "
+                        "reference")
     p.add_argument("--paper", action="store_true",
                    help="the paper's model and schedule (256-unit model, 25 batches per episode; demos: --demos)")
     p.add_argument("--demos", type=int, default=0, help="train and held-out demonstrations each (0: 200 / 50)")

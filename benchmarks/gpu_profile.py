@@ -57,7 +57,8 @@ def _union_length(intervals: list[tuple[float, float]]) -> float:
 
 def summarise_trace(trace_dir: str, top: int = 25) -> dict[str, Any]:
     """Reduce the newest Perfetto trace under ``trace_dir`` to the numbers in the module docstring."""
-    path = sorted(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True), key=os.path.getmtime)[-1]
+    traces = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+    path = sorted(traces, key=os.path.getmtime)[-1]
     with gzip.open(path) as f:
         data = json.load(f)
     events = data["traceEvents"] if isinstance(data, dict) else data
@@ -78,7 +79,8 @@ def summarise_trace(trace_dir: str, top: int = 25) -> dict[str, Any]:
         "copy": {"count": len(copies), "total_ms": sum(e["dur"] for e in copies) * 1e-3},
     }
     by_kind["other"] = {"count": len(ops) - len(gemms) - len(copies),
-                        "total_ms": sum(e["dur"] for e in ops) * 1e-3 - by_kind["gemm"]["total_ms"] - by_kind["copy"]["total_ms"]}
+                        "total_ms": sum(e["dur"] for e in ops) * 1e-3 - by_kind["gemm"]["total_ms"]
+                        - by_kind["copy"]["total_ms"]}
     ranked = sorted(per_name.items(), key=lambda kv: -sum(kv[1]))[:top]
     return {
         "trace": os.path.relpath(path, trace_dir),

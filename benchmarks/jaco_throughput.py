@@ -116,9 +116,11 @@ def pixel_row(num_envs: int, steps: int, render_every: int, impl: str, rounds: i
     rel = lambda k: float(np.median(np.asarray(rates[k]) / np.asarray(rates["physics"])))  # noqa: E731
     return {
         "kind": "pixels", "env_id": "JacoLift", "impl": impl, "num_envs": num_envs, "steps": steps, "rounds": rounds,
-        "threads": threads or native.default_threads(), "image": "64x64x3 uint8, front_close", "render_every": render_every,
+        "threads": threads or native.default_threads(), "image": "64x64x3 uint8, front_close",
+        "render_every": render_every,
         "pixels_steps_per_s": med["pixels"], "pixels_sparse_steps_per_s": med["pixels_sparse"],
-        "physics_steps_per_s": med["physics"], "pixels_vs_physics": rel("pixels"), "pixels_sparse_vs_physics": rel("pixels_sparse"),
+        "physics_steps_per_s": med["physics"], "pixels_vs_physics": rel("pixels"),
+        "pixels_sparse_vs_physics": rel("pixels_sparse"),
         "pixels_compile_s": sides["pixels"][1], "pixels_sparse_compile_s": sides["pixels_sparse"][1],
         "physics_compile_s": sides["physics"][1], "rates_per_round": rates,
     }
@@ -156,14 +158,18 @@ def _print(r: dict[str, Any]) -> None:
     if r["kind"] == "raw_step":
         print(f"raw_step {r['env_id']:>10} {r['num_envs']:>5} envs  native {r['ours_steps_per_s']:>8,.0f}  "
               f"Batch.step {r['reference_steps_per_s']:>8,.0f} ({r['ratio']:.2f}x)  "
-              f"rollout {r['reference_rollout_steps_per_s']:>8,.0f} ({r['ratio_vs_rollout']:.2f}x)  steps/s", flush=True)
+              f"rollout {r['reference_rollout_steps_per_s']:>8,.0f} ({r['ratio_vs_rollout']:.2f}x)  steps/s",
+              flush=True)
     elif r["kind"] == "pixels":
-        print(f"pixels   {r['env_id']:>10} {r['num_envs']:>5} envs  {r['impl']:>6}  pixels {r['pixels_steps_per_s']:>8,.0f}  "
-              f"every {r['render_every']} {r['pixels_sparse_steps_per_s']:>8,.0f}  physics {r['physics_steps_per_s']:>8,.0f}  "
+        print(f"pixels   {r['env_id']:>10} {r['num_envs']:>5} envs  {r['impl']:>6}  "
+              f"pixels {r['pixels_steps_per_s']:>8,.0f}  every {r['render_every']} "
+              f"{r['pixels_sparse_steps_per_s']:>8,.0f}  physics {r['physics_steps_per_s']:>8,.0f}  "
               f"({r['pixels_vs_physics']:.2f}x, {r['pixels_sparse_vs_physics']:.2f}x of physics)  compile "
-              f"{r['pixels_compile_s']:.0f}/{r['pixels_sparse_compile_s']:.0f}/{r['physics_compile_s']:.0f}s", flush=True)
+              f"{r['pixels_compile_s']:.0f}/{r['pixels_sparse_compile_s']:.0f}/{r['physics_compile_s']:.0f}s",
+              flush=True)
     else:
-        ref = f"native {r['reference_steps_per_s']:>8,.0f} on {r['threads']} cores ({r['ratio']:.2f}x)" if "ratio" in r else ""
+        ref = (f"native {r['reference_steps_per_s']:>8,.0f} on {r['threads']} cores ({r['ratio']:.2f}x)"
+               if "ratio" in r else "")
         print(f"mjx      {r['env_id']:>10} {r['num_envs']:>5} envs  mjx-jax {r['ours_steps_per_s']:>9,.0f}  {ref}  "
               f"compile {r['ours_compile_s']:.0f}s", flush=True)
 
@@ -190,8 +196,8 @@ def main(argv: list[str] | None = None) -> None:
     pixel_steps = args.pixel_steps or (20 if gpu else 8)
     budget = args.step_budget or (81920 if gpu else 1536)
     steps = lambda n: max(args.render_every, budget // n)  # noqa: E731
-    base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(), "commit": source_commit(),
-            "command": " ".join(["python -m benchmarks.jaco_throughput"] + (sys.argv[1:] if argv is None else argv))}
+    base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(),
+            "commit": source_commit()}
     print(f"device: {base['device']}  cores: {os.cpu_count()}", flush=True)
     rows: list[dict[str, Any]] = []
 

@@ -1,7 +1,7 @@
 """Raw env-step rate of the native backend against bare ``mujoco.batch.Batch`` and MJX-JAX.
 
-All three sides step the same model (default: DM Control's cheetah, our CheetahRun, solver 4/8; `--env-ids` for others) on
-the same CPU, in one process, from the same reset states, with random actions:
+All three sides step the same model (default: DM Control's cheetah, our CheetahRun, solver 4/8; `--env-ids` for
+others) on the same CPU, in one process, from the same reset states, with random actions:
 
 * ``native``: mjxrl's ``CheetahRun`` on ``impl="native"``, ``jit(scan(vmap(env.step)))``
   (observation, reward and the clock computed in JAX every step, as in training);
@@ -38,8 +38,8 @@ from benchmarks.train_throughput import raw_step_runner
 from mjxrl import native, physics
 
 
-def bare_batch_runner(num_envs: int, steps: int, threads: int, stage: int, persistent: bool, seed: int = 0, env_id: str = "CheetahRun",
-                      env_over: dict[str, Any] | None = None, scale_ctrl: bool = False):
+def bare_batch_runner(num_envs: int, steps: int, threads: int, stage: int, persistent: bool, seed: int = 0,
+                      env_id: str = "CheetahRun", env_over: dict[str, Any] | None = None, scale_ctrl: bool = False):
     """A timed runner of a bare ``Batch.step`` loop on the same model and start states
     (``n_substeps`` physics steps per control step, controls written when the model has any).
     ``env_over``: env config overrides (``pixels=False``, ...), as :func:`raw_step_runner`'s;
@@ -90,7 +90,8 @@ def rollout_runner(num_envs: int, steps: int, threads: int, seed: int = 0, env_i
         mujoco.mj_setState(m, d, row, int(mujoco.mjtState.mjSTATE_INTEGRATION))
         mujoco.mj_getState(m, d, state0[i], full)  # rollout's initial states are mjSTATE_FULLPHYSICS
     actions = np.random.default_rng(seed).uniform(-1, 1, (steps, num_envs, env.action_size))[..., : m.nu]
-    ctrl = np.ascontiguousarray(np.repeat((actions * m.actuator_ctrlrange[:, 1]).transpose(1, 0, 2), env.physics.n_substeps, axis=1))
+    scaled = (actions * m.actuator_ctrlrange[:, 1]).transpose(1, 0, 2)
+    ctrl = np.ascontiguousarray(np.repeat(scaled, env.physics.n_substeps, axis=1))
     nthread = env.physics.sim.threads
     datas = [mujoco.MjData(m) for _ in range(nthread)]
     out_state = np.empty((num_envs, nstep, state0.shape[-1]))
@@ -109,9 +110,9 @@ def rollout_runner(num_envs: int, steps: int, threads: int, seed: int = 0, env_i
     return run
 
 
-def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: bool, rounds: int, env_id: str = "CheetahRun",
-            env_over: dict[str, Any] | None = None, with_rollout: bool = False, scale_ctrl: bool = False,
-            with_persistent: bool = True) -> dict[str, Any]:
+def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: bool, rounds: int,
+            env_id: str = "CheetahRun", env_over: dict[str, Any] | None = None, with_rollout: bool = False,
+            scale_ctrl: bool = False, with_persistent: bool = True) -> dict[str, Any]:
     """One row at ``num_envs``: native, bare references, optionally ``mujoco.rollout``
     (:func:`rollout_runner`) and MJX-JAX; ``env_over``: env config overrides for every side,
     ``scale_ctrl`` as :func:`bare_batch_runner`'s; ``with_persistent=False`` skips the two
@@ -141,7 +142,8 @@ def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: b
     median = lambda k: float(np.median(rates[k]))  # noqa: E731
     ratio = lambda ref: float(np.median(np.asarray(rates["native"]) / np.asarray(rates[ref])))  # noqa: E731
     row: dict[str, Any] = {
-        "kind": "raw_step", "env_id": env_id, "impl": "native", "num_envs": num_envs, "threads": threads, "rounds": rounds,
+        "kind": "raw_step", "env_id": env_id, "impl": "native", "num_envs": num_envs, "threads": threads,
+        "rounds": rounds,
         "ours_steps_per_s": median("native"),
         "reference_steps_per_s": median("bare"),
         "ratio": ratio("bare"),
@@ -153,7 +155,8 @@ def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: b
         row.update({
             "reference_persistent_steps_per_s": median("bare_persistent"),
             "reference_persistent": "persistent Batch.step(): one MjData per simulation kept between calls, no stage",
-            "persistent_vs_reference": float(np.median(np.asarray(rates["bare_persistent"]) / np.asarray(rates["bare"]))),
+            "persistent_vs_reference": float(np.median(np.asarray(rates["bare_persistent"])
+                                                       / np.asarray(rates["bare"]))),
             "reference_vel_steps_per_s": median("bare_vel"),
             "reference_vel_vs_reference": float(np.median(np.asarray(rates["bare_vel"]) / np.asarray(rates["bare"]))),
             "ratio_vs_reference_vel": ratio("bare_vel"),
@@ -199,8 +202,8 @@ def main(argv: list[str] | None = None) -> None:
     args.out = output_path(args, "native_throughput")
     base = {"device": device_name(), "versions": versions()}
     print(f"device: {base['device']}")
-    print(f"{'env':>18} {'envs':>6} {'thr':>4} {'native':>11} {'bare':>11} {'ratio':>7} {'pers/bare':>9} {'vel/bare':>9} "
-          f"{'bare+vel':>11} {'ratio':>7} {'mjx-jax':>10} {'native/jax':>8}")
+    print(f"{'env':>18} {'envs':>6} {'thr':>4} {'native':>11} {'bare':>11} {'ratio':>7} {'pers/bare':>9} "
+          f"{'vel/bare':>9} {'bare+vel':>11} {'ratio':>7} {'mjx-jax':>10} {'native/jax':>8}")
     rows = []
     for env_id in [e for e in args.env_ids.split(",") if e]:
         for n in [int(x) for x in args.envs.split(",") if x]:

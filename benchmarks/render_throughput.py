@@ -67,7 +67,8 @@ def _camera_poses(poses: render.Poses, cam: int) -> render.Poses:
     return poses._replace(cam_xpos=poses.cam_xpos[:, cam], cam_xmat=poses.cam_xmat[:, cam])
 
 
-def ours_rate(scene: render.Scene, poses: render.Poses, batch: int, repeats: int = 3, chunk: int = 0) -> dict[str, float]:
+def ours_rate(scene: render.Scene, poses: render.Poses, batch: int, repeats: int = 3,
+              chunk: int = 0) -> dict[str, float]:
     """Steady frames/s of one jitted batched call, and its compile time."""
     n = poses.geom_xpos.shape[0]
     idx = np.arange(batch) % n

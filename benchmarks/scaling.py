@@ -16,7 +16,7 @@ Usage::
 
     python -m benchmarks.scaling          # every device count that fits
     XLA_FLAGS=--xla_force_host_platform_device_count=2 JAX_PLATFORMS=cpu \\
-        python -m benchmarks.scaling --per-device-envs 8 --chunks 1 --out /tmp/scaling.json   # fake devices: a code check only
+        python -m benchmarks.scaling --per-device-envs 8 --chunks 1 --out /tmp/scaling.json   # fake devices: a check
 """
 
 from __future__ import annotations
@@ -85,7 +85,8 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_output_arguments(p)
     on_cpu = jax.devices()[0].platform == "cpu"
-    p.add_argument("--devices", default="1,2,4,8", help="device counts to measure (those above jax.device_count() are skipped)")
+    p.add_argument("--devices", default="1,2,4,8",
+                   help="device counts to measure (those above jax.device_count() are skipped)")
     p.add_argument("--per-device-envs", type=int, default=64 if on_cpu else 2048, help="envs on each device")
     p.add_argument("--unrolls", type=int, default=1 if on_cpu else 16, help="unrolls of every env per update")
     p.add_argument("--chunks", type=int, default=3, help="timed chunks (after a warm-up one)")
@@ -107,7 +108,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{'devices':>7} {'envs':>7} {'steps/s':>12} {'speedup':>8} {'efficiency':>10} {'compile s':>9}")
     rows: list[dict[str, Any]] = []
     for n in counts:
-        r = scaling_rate(n, args.per_device_envs, ppo_cfg, args.unrolls, args.chunks, args.iterations_per_chunk, args.impl)
+        r = scaling_rate(n, args.per_device_envs, ppo_cfg, args.unrolls, args.chunks, args.iterations_per_chunk,
+                         args.impl)
         ref = next((x["steps_per_s"] for x in rows if x["num_devices"] == 1), None)
         r["speedup"] = r["steps_per_s"] / ref if ref else (1.0 if n == 1 else None)
         rows.append(dict(base, **r))

@@ -90,11 +90,13 @@ def main(argv: list[str] | None = None) -> None:
             qpos = qpos if native_here else mjx_qpos
         reference = qpos if reference is None else reference
         dev = np.abs(qpos - reference).max(axis=-1)  # (T, K)
-        row.update(median_dev=float(np.median(dev.max(axis=0))), max_dev=float(dev.max()), finite=bool(np.isfinite(qpos).all()))
+        row.update(median_dev=float(np.median(dev.max(axis=0))), max_dev=float(dev.max()),
+                   finite=bool(np.isfinite(qpos).all()))
         rows.append(row)
-        rates = "".join(f"{row[k]:>10,.0f}" if k in row else f"{'-':>10}" for k in ("native_steps_per_s", "mjx_steps_per_s"))
-        print(f"{it:>4}/{ls:<3}{':' + loop:<7} {row['median_dev']:>11.2e} {row['max_dev']:>9.2e} {str(row['finite']):>7} {rates}",
-              flush=True)
+        rates = "".join(f"{row[k]:>10,.0f}" if k in row else f"{'-':>10}"
+                        for k in ("native_steps_per_s", "mjx_steps_per_s"))
+        print(f"{it:>4}/{ls:<3}{':' + loop:<7} {row['median_dev']:>11.2e} {row['max_dev']:>9.2e} "
+              f"{str(row['finite']):>7} {rates}", flush=True)
         write_rows(args.out, rows)
     print(f"wrote {args.out}")
 

@@ -143,7 +143,8 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: PPOConfig, anchor: bo
     With ``out``, the JSON is rewritten after every row so a run cut short keeps what it measured.
     """
     if anchor and env_id != "CheetahRun":
-        raise SystemExit(f"the anchor (Playground + Brax PPO) exists for CheetahRun only, not {env_id}; pass --no-anchor")
+        raise SystemExit(f"the anchor (Playground + Brax PPO) exists for CheetahRun only, not {env_id}; "
+                         "pass --no-anchor")
     if anchor:
         from benchmarks import anchor as anchor_mod
 
@@ -169,7 +170,8 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: PPOConfig, anchor: bo
     for n in ppo_envs:
         ppo_cfg = fit_batch(ppo_cfg, n)
         ours = ours_ppo_rate(n, ppo_cfg, ppo_chunks, impl=impl, env_over=env_over, train_over=train_over, env_id=env_id)
-        print(f"  ours at {n} envs: {ours['steps_per_s']:,.0f} steps/s ({ours['measured_steps']:,} timed steps)", flush=True)
+        print(f"  ours at {n} envs: {ours['steps_per_s']:,.0f} steps/s ({ours['measured_steps']:,} timed steps)",
+              flush=True)
         ref = None
         if anchor:
             per_update = ppo_cfg.batch_size * ppo_cfg.num_minibatches * ppo_cfg.unroll_length
@@ -191,7 +193,8 @@ def run(raw_envs: list[int], ppo_envs: list[int], ppo_cfg: PPOConfig, anchor: bo
 
 
 def _row(base, kind, n, ours, ref, ppo_cfg=None) -> dict[str, Any]:
-    row = dict(base, kind=kind, num_envs=n, ours_steps_per_s=ours["steps_per_s"], compile_s=ours["compile_s"], ours=ours)
+    row = dict(base, kind=kind, num_envs=n, ours_steps_per_s=ours["steps_per_s"], compile_s=ours["compile_s"],
+               ours=ours)
     if ref is not None:
         row.update(anchor_steps_per_s=ref["steps_per_s"], ratio=ours["steps_per_s"] / ref["steps_per_s"],
                    anchor_compile_s=ref.get("compile_s"), anchor=ref)
@@ -202,8 +205,8 @@ def _row(base, kind, n, ours, ref, ppo_cfg=None) -> dict[str, Any]:
 
 def _print_row(r: dict[str, Any]) -> None:
     anchor = f"{r['anchor_steps_per_s']:>12,.0f}  {r['ratio']:6.2f}x" if "ratio" in r else f"{'-':>12}  {'-':>7}"
-    print(f"{r['kind']:10s} {r['num_envs']:>7}  {r['ours_steps_per_s']:>12,.0f}  {anchor}  compile {r['compile_s']:6.1f}s",
-          flush=True)
+    print(f"{r['kind']:10s} {r['num_envs']:>7}  {r['ours_steps_per_s']:>12,.0f}  {anchor}  "
+          f"compile {r['compile_s']:6.1f}s", flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -235,8 +238,9 @@ def main(argv: list[str] | None = None) -> None:
     ints = lambda s: [int(x) for x in s.split(",") if x]  # noqa: E731
     print(f"device: {device_name()} | ppo config: {'cpu-sized' if cpu_config else 'playground'}")
     print(f"{'kind':10s} {'envs':>7}  {'ours steps/s':>12}  {'anchor':>12}  {'ratio':>7}")
-    rows = run(ints(args.raw_envs), ints(args.ppo_envs), ppo_cfg, not args.no_anchor, args.ppo_chunks, args.anchor_evals,
-               args.raw_steps, args.out, args.impl, args.anchor_precision, sets["env"], sets["train"], args.env_id)
+    rows = run(ints(args.raw_envs), ints(args.ppo_envs), ppo_cfg, not args.no_anchor, args.ppo_chunks,
+               args.anchor_evals, args.raw_steps, args.out, args.impl, args.anchor_precision, sets["env"],
+               sets["train"], args.env_id)
     write_rows(args.out, rows)
     print(f"wrote {args.out}")
 

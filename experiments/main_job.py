@@ -38,7 +38,8 @@ def summarise(run_dir: Path) -> dict:
     with open(run_dir / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     num = lambda r, k: float(r[k]) if r.get(k) not in (None, "") else math.nan  # noqa: E731
-    returns = [(int(r["env_steps"]), num(r, "episode_return")) for r in rows if not math.isnan(num(r, "episode_return"))]
+    returns = [(int(r["env_steps"]), num(r, "episode_return")) for r in rows
+               if not math.isnan(num(r, "episode_return"))]
     evals = [r for r in rows if not math.isnan(num(r, "eval_return"))]
     if not returns or not evals:
         raise SystemExit(f"{run_dir}/metrics.csv has no episode returns or no final evaluation")

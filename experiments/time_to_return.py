@@ -74,7 +74,8 @@ def ours_time_to_return(target: float, num_envs: int, max_steps: int, eval_every
         loops._attach_eval(setup, state, [row])  # noqa: SLF001
         curve.append((time.perf_counter() - t0, iteration * setup.steps_per_iteration, row["eval_return"]))
         print(f"  ours   {curve[-1][0]:7.1f}s {curve[-1][1]:>10,} steps  eval {row['eval_return']:7.1f}", flush=True)
-    return _summary(curve, target, setup.config.learner.__dict__ | {"num_envs": num_envs, "impl": setup.env.physics.impl})
+    config = setup.config.learner.__dict__ | {"num_envs": num_envs, "impl": setup.env.physics.impl}
+    return _summary(curve, target, config)
 
 
 def anchor_time_to_return(target: float, num_envs: int, steps: int, evals: int, ppo_cfg: PPOConfig) -> dict[str, Any]:
@@ -160,8 +161,10 @@ def main(argv: list[str] | None = None) -> None:
     row = dict(base, kind="time_to_return", impl=ours["config"]["impl"], ours=ours)
     if len(runs) > 1:
         finals = [r["final_eval_return"] for r in runs]
-        row.update(ours_seeds=runs, ours_final_eval_mean=float(np.mean(finals)), ours_final_eval_min=float(np.min(finals)))
-        print(f"ours over seeds {seeds}: final eval {', '.join(f'{f:.0f}' for f in finals)} (mean {np.mean(finals):.0f})")
+        row.update(ours_seeds=runs, ours_final_eval_mean=float(np.mean(finals)),
+                   ours_final_eval_min=float(np.min(finals)))
+        print(f"ours over seeds {seeds}: final eval {', '.join(f'{f:.0f}' for f in finals)} "
+              f"(mean {np.mean(finals):.0f})")
     write(out, name, dict(row, complete=args.no_anchor))
     if not args.no_anchor:
         ref = anchor_time_to_return(args.target, args.num_envs, args.anchor_steps, args.anchor_evals, ppo_cfg)
