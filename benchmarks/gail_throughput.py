@@ -15,7 +15,7 @@ Rows (``variant``), all measured as steady-state env steps/s of the whole traini
 Usage::
 
     python -m benchmarks.gail_throughput        # native, CPU
-    bash benchmarks/run_gpu_gail.sh      # GPU machine: --mode gpu (MJX-JAX, 1024 envs)
+    bash benchmarks/device.sh gpu-gail   # GPU machine: --mode gpu (MJX-JAX, 1024 envs)
 
 Target: the pixel learner >= 10K env steps/s including rendering on one H100.
 """

@@ -20,7 +20,7 @@ Rows (``kind``):
 Usage::
 
     python -m benchmarks.jaco_throughput --mode cpu
-    bash benchmarks/run_gpu_jaco.sh     # GPU machine: --mode gpu
+    bash benchmarks/device.sh gpu-jaco  # GPU machine: --mode gpu
 """
 
 from __future__ import annotations

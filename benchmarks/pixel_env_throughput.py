@@ -22,7 +22,7 @@ protocols (``paper``: 420 agent steps; ``benchmark``: 1000 physics steps, dm_con
 Usage::
 
     python -m benchmarks.pixel_env_throughput
-    (GPU, MJX-JAX physics + ray caster at 4096 envs: bash benchmarks/run_gpu_pixel_envs.sh)
+    (GPU, MJX-JAX physics + ray caster at 4096 envs: bash benchmarks/device.sh gpu-pixel-envs)
 """
 
 from __future__ import annotations

@@ -49,9 +49,13 @@ def fit_batch(cfg: PPOConfig, num_envs: int) -> PPOConfig:
     return dataclasses.replace(cfg, batch_size=max(cfg.batch_size, per_mb))
 
 
-def as_dict(cfg: PPOConfig) -> dict[str, Any]:
-    """``cfg`` as the learner overrides of :func:`mjxrl.loops.make_config` and as a JSON row (lists for tuples)."""
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in config_lib.to_dict(cfg).items()}
+def as_dict(cfg: PPOConfig | dict[str, Any]) -> dict[str, Any]:
+    """``cfg`` as the learner overrides of :func:`mjxrl.loops.make_config` and as a JSON row (lists for tuples).
+
+    A dict is taken as learner overrides already (another algorithm's, such as GAIL's) and copied.
+    """
+    items = cfg.items() if isinstance(cfg, dict) else config_lib.to_dict(cfg).items()
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in items}
 
 
 def to_brax(cfg: PPOConfig, num_envs: int) -> dict[str, Any]:

@@ -81,10 +81,13 @@ def ours_raw_step_rate(num_envs: int, steps: int = 1000, seed: int = 0, impl: st
     return {"steps_per_s": num_envs * steps / run_s, "compile_s": compile_s, "run_s": run_s}
 
 
-def compiled_chunk(num_envs: int, ppo_cfg: PPOConfig, iterations_per_chunk: int = 1, impl: str = "jax",
+def compiled_chunk(num_envs: int, ppo_cfg: PPOConfig | dict[str, Any], iterations_per_chunk: int = 1, impl: str = "jax",
                    env_over: dict[str, Any] | None = None, train_over: dict[str, Any] | None = None,
                    env_id: str = "CheetahRun"):
-    """mjxrl's training chunk on ``env_id``, built and compiled: ``(setup, state, chunk, compile_s)``."""
+    """mjxrl's training chunk on ``env_id``, built and compiled: ``(setup, state, chunk, compile_s)``.
+
+    ``ppo_cfg``: a PPO config, or the learner overrides of ``train_over["algo"]`` (GAIL's, ...).
+    """
     cfg = loops.make_config(
         {"env_id": env_id, "num_envs": num_envs, "iterations_per_chunk": iterations_per_chunk, "impl": impl,
          "total_steps": 10**12, **(train_over or {})},
@@ -98,7 +101,7 @@ def compiled_chunk(num_envs: int, ppo_cfg: PPOConfig, iterations_per_chunk: int 
     return setup, state, chunk, time.perf_counter() - t
 
 
-def ours_ppo_rate(num_envs: int, ppo_cfg: PPOConfig, chunks: int = 3, iterations_per_chunk: int = 1,
+def ours_ppo_rate(num_envs: int, ppo_cfg: PPOConfig | dict[str, Any], chunks: int = 3, iterations_per_chunk: int = 1,
                   impl: str = "jax", env_over: dict[str, Any] | None = None,
                   train_over: dict[str, Any] | None = None, env_id: str = "CheetahRun") -> dict[str, float]:
     """Steady-state env steps/s of mjxrl's training loop and time to the first update."""
