@@ -162,7 +162,7 @@ def encoder_data(task: str, episodes: int, seed: int = 0) -> np.ndarray:
     if task == "PegInsertion":
         env = core.make(task)
         preset = demos_lib.preset(task)
-        demos, _ = demos_lib.collect(env, task, episodes, seed=seed, verbose=False, expert_noise=preset.expert_noise,
+        demos, _ = demos_lib.collect(env, episodes, seed=seed, verbose=False, expert_noise=preset.expert_noise,
                                      keep_failures=preset.keep_failures, batch=episodes)  # all kept: no spare frames
         return np.asarray(demos.obs["pixels"])
     env = core.make(task, protocol="paper")
