@@ -230,7 +230,6 @@ def main(argv: list[str] | None = None) -> int:
     """CLI: run a suite's steps one after the other; a failed or timed-out step does not stop the others."""
     p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n")[0])
     p.add_argument("suite", nargs="?", help=f"one of {', '.join(SUITES)}")
-    p.add_argument("extra", nargs="*", help="after --: more arguments for every step")
     p.add_argument("--list", action="store_true", help="print the suites and their steps")
     p.add_argument("--only", default="", help="comma-separated steps (benchmark or benchmark-variant)")
     p.add_argument("--device-tag", default=None,
@@ -240,7 +239,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="config override for every step that takes one, as `mjxrl train --set`")
     p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
-    args = p.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    p.epilog = "Arguments after -- go to every step (e.g. -- --envs 4 --rounds 1)."
+    args = p.parse_args(argv[:len(argv) - len(extra) - (1 if "--" in argv else 0)])
+    args.extra = extra
     if args.list or not args.suite:
         list_suites()
         return 0
