@@ -37,7 +37,8 @@ COMMAND_BUFFERS = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
 class Step:
     """One process of a suite: ``python -m <module> <args>`` writing ``<benchmark>[-<variant>].json``.
 
-    ``experiment``: the module is an experiment that takes ``--out FOLDER`` (it writes JSON + PNG there);
+    ``experiment``: the module is an experiment that takes ``--out FOLDER`` (it writes JSON + PNG there;
+    ``out_folder`` under the device's folder for an experiment whose results sit in a folder of its own);
     ``takes_set``: the runner's ``--set`` is passed on; ``env``: extra environment (``XLA_FLAGS``, ...).
     """
 
@@ -48,6 +49,7 @@ class Step:
     env: tuple[tuple[str, str], ...] = ()
     experiment: bool = False
     takes_set: bool = True
+    out_folder: str = ""
 
     @property
     def name(self) -> str:
@@ -157,7 +159,8 @@ SUITES: dict[str, Suite] = {
     "gpu-ddpg": Suite("DDPG update rates and trajectory-optimisation latency, then the state-DDPG run", "gpu", (
         _b("ddpg_throughput", "--envs", "25,256,1024", "--horizons", "1,10", "--linesearch-steps", "8",
            "--plan-batches", "0", timeout=170, takes_set=False),
-        _x("latent_ddpg", "state", "--seeds", "5", "--runs", "/tmp/latent_ddpg_runs", timeout=380, takes_set=False),
+        _x("latent_ddpg", "state", "--seeds", "5", "--runs", "/tmp/latent_ddpg_runs", timeout=380, takes_set=False,
+           out_folder="latent_ddpg"),
     )),
     "gpu-gail": Suite("PPO, PPO + GAIL on state, visuomotor GAIL on pixels: JacoLift at 1024 envs", "gpu", (
         _b("gail_throughput", "--mode", "gpu", timeout=560, takes_set=False),
@@ -192,7 +195,7 @@ def commands(suite: Suite, args: argparse.Namespace) -> list[tuple[Step, list[st
         if step.experiment:
             root = pathlib.Path(args.results) if args.results else EXPERIMENT_RESULTS
             tag = tag or _device_tag()
-            cmd += ["--out", str(root / tag)]
+            cmd += ["--out", str(root / tag / step.out_folder)]
             if step.module.endswith(("time_to_return", "main_job")) and variant:
                 cmd += ["--variant", variant]
         elif variant:
