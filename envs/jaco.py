@@ -101,6 +101,9 @@ FRONT_CLOSE = ((0.0, -0.6, 0.75), (1.0, 0.0, 0.0, 0.0, 0.7, 0.75))
 DOWN_QUAT = (0.0, 0.70710678118, 0.70710678118, 0.0)
 TCP_START = (0.0, 0.0, 0.3)  # centre of dm_control's lift TCP box
 TCP_SITE = "pinchsite"
+# each block's entries in the ``object`` observation: offset from the pinch site, position, quaternion
+BLOCK_OBS = {"rel": slice(0, 3), "pos": slice(3, 6), "quat": slice(6, 10)}
+BLOCK_OBS_SIZE = 10
 TIMESTEP, N_SUBSTEPS = 0.002, 25
 BLOCK_RGBA = ((1.0, 0.5, 0.1, 1.0), (1.0, 0.45, 0.75, 1.0))  # orange, pink
 ROBOT_FRICTION, TABLE_FRICTION = 0.5, 0.4

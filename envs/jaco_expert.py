@@ -212,8 +212,8 @@ def expert(env: jaco_env.JacoEnv) -> Policy:
         qpos = obs["state"][: m.nq]
         q, fingers = qpos[arm_q], qpos[finger_q]
         finger_vel = obs["state"][m.nq:][finger_v]
-        blocks = obs["object"].reshape(n, 10)
-        pos, quat = blocks[:, 3:6], blocks[:, 6:10]
+        blocks = obs["object"].reshape(n, jaco_env.BLOCK_OBS_SIZE)
+        pos, quat = blocks[:, jaco_env.BLOCK_OBS["pos"]], blocks[:, jaco_env.BLOCK_OBS["quat"]]
         grip, mat, _ = kinematics.jaco_forward(kin, q)
         target, grasp, held = pick(grip, fingers, finger_vel, pos[0])
         hand = hand_yaw(mat)

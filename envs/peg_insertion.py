@@ -68,6 +68,8 @@ MODEL_XML = pathlib.Path(__file__).with_name("peg_insertion.xml")
 TUBE_HALF, TUBE_HEIGHT = 0.02, 0.08
 PEG_RADIUS, PEG_HALF = 0.012, 0.04
 PEG_REACH = PEG_HALF + PEG_RADIUS  # peg centre to its top / tip sites
+# the ``object`` observation: the peg tip relative to the tube's top centre, the peg's axis (top - tip)
+OBJECT_OBS = {"tip": slice(0, 3), "axis": slice(3, 6)}
 # ~30 rad/s servos on the Jaco's rotor armature (4 / 2 kg m^2), slightly underdamped; the
 # torque limits bound a full 0.05 rad step to about 0.2 s
 SERVO_KP = (3600.0,) * 3 + (1800.0,) * 3

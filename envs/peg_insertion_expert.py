@@ -43,7 +43,7 @@ def expert(env: peg.PegInsertion) -> Policy:
         del key
         q = obs["state"][:6]
         grip, _, jac = jaco_kinematics.jaco_forward(kin, q)
-        tip = tube + obs["object"][:3]
+        tip = tube + obs["object"][peg.OBJECT_OBS["tip"]]
         off = tip[:2] - tube[:2]  # the tip's miss of the opening's axis
         over = jnp.linalg.norm(grip[:2] - tube[:2]) < 2 * PEG_ALIGN
         inside = (tip[2] < tube[2]) & jnp.all(jnp.abs(off) < peg.TUBE_HALF)
