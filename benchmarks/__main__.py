@@ -104,6 +104,9 @@ SUITES: dict[str, Suite] = {
         _x("time_to_return"),
         _x("main_job", takes_set=False),
     )),
+    "fidelity": Suite("Fetch against gymnasium-robotics: MuJoCo version vs mjxrl's model edits (oracle venv)", "cpu", (
+        _b("fidelity", "--episodes", "200", "--jax-episodes", "8", takes_set=False),
+    )),
     "host-cpu": Suite("the native backend on the GPU machine's CPU cores (JAX on the CPU)", "gpu", (
         _b("native_throughput", timeout=300, env=(("JAX_PLATFORMS", "cpu"),), takes_set=False),
         _b("train_throughput", "--impl", "native", "--raw-envs", "", "--ppo-envs", "1024", variant="native",

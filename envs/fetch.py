@@ -212,17 +212,16 @@ def _add_puck_striker(spec: mujoco.MjSpec) -> None:
         spec.geom(f"robot0:{side}_gripper_finger_link").margin = 0.0
 
 
-def build_spec(task: FetchTaskSpec, config: FetchConfig) -> mujoco.MjSpec:
-    """The reference MJCF edited for MJX (module docstring: deviations)."""
-    spec = mujoco.MjSpec.from_file(str(assets_dir() / task.xml))
+def _fix_base(spec: mujoco.MjSpec, task: FetchTaskSpec, config: FetchConfig) -> None:
     base = spec.body("robot0:base_link")
     base.pos = np.asarray(base.pos) + np.asarray(task.base_slides)
     for i in range(3):
         spec.delete(spec.joint(f"robot0:slide{i}"))
+
+
+def _collision_set(spec: mujoco.MjSpec, task: FetchTaskSpec, config: FetchConfig) -> None:
     for geom in spec.geoms:
         geom.contype = geom.conaffinity = 0  # visual only unless given a group below
-        if geom.type == mujoco.mjtGeom.mjGEOM_MESH:
-            geom.margin = 0.0
     table = next(g for g in spec.geoms if g.parent.name == "table0")  # unnamed in push/pick_and_place
     groups = [
         (spec.geom("robot0:r_gripper_finger_link"), "fingers"),
@@ -236,7 +235,7 @@ def build_spec(task: FetchTaskSpec, config: FetchConfig) -> mujoco.MjSpec:
         geom.contype, geom.conaffinity = _GROUPS[group]
     # the fingers meet the table top as a plane: MJX's box-box contact puts the point on a
     # face instead of mid-penetration as MuJoCo does, and with the fingers pressed onto the
-    # table (the reference's start pose) that alone moved the grip ~2 cm between backends
+    # table (the reference's start pose) that alone moved the grip apart between backends
     # within one step (plane-box contacts agree)
     top = np.asarray(table.pos) if table.parent.name == "world" else np.asarray(table.parent.pos) + np.asarray(table.pos)
     plane = spec.worldbody.add_geom(
@@ -244,11 +243,56 @@ def build_spec(task: FetchTaskSpec, config: FetchConfig) -> mujoco.MjSpec:
         pos=[top[0], top[1], top[2] + table.size[2]], rgba=[0, 0, 0, 0], friction=table.friction, condim=table.condim,
     )
     plane.contype, plane.conaffinity = _GROUPS["table_top"]
+
+
+def _mesh_margins(spec: mujoco.MjSpec, task: FetchTaskSpec, config: FetchConfig) -> None:
+    for geom in spec.geoms:
+        if geom.type == mujoco.mjtGeom.mjGEOM_MESH:
+            geom.margin = 0.0
+
+
+def _puck_striker(spec: mujoco.MjSpec, task: FetchTaskSpec, config: FetchConfig) -> None:
     if task.kind == "slide":
         _add_puck_striker(spec)
+
+
+def _fuse_static(spec: mujoco.MjSpec, task: FetchTaskSpec, config: FetchConfig) -> None:
     spec.compiler.fusestatic = True  # jointless bodies (cameras, table, ...) deepen MJX's kinematic tree
+
+
+def _solver(spec: mujoco.MjSpec, task: FetchTaskSpec, config: FetchConfig) -> None:
     spec.option.iterations = config.solver_iterations
     spec.option.ls_iterations = config.ls_iterations
+
+
+# mjxrl's edits of the reference MJCF, in the order they are applied (module docstring:
+# deviations); each can be applied alone or in a prefix to the reference model to measure
+# what it changes (benchmarks/fidelity.py)
+MODEL_EDITS = {
+    "fixed_base": _fix_base,
+    "collision_set": _collision_set,
+    "puck_striker": _puck_striker,  # Slide: what the fingers hit once the cylinder meets only the table top
+    "mesh_margins": _mesh_margins,
+    "fuse_static": _fuse_static,
+    "solver": _solver,
+}
+
+
+def reference_spec(task: FetchTaskSpec) -> mujoco.MjSpec:
+    """The reference MJCF as gymnasium-robotics ships it."""
+    return mujoco.MjSpec.from_file(str(assets_dir() / task.xml))
+
+
+def build_spec(task: FetchTaskSpec, config: FetchConfig, edits: tuple[str, ...] | None = None) -> mujoco.MjSpec:
+    """The reference MJCF with ``edits`` (names of :data:`MODEL_EDITS`, applied in that
+    table's order; default all of them: the model the envs run, edited for MJX)."""
+    unknown = set(edits or ()) - set(MODEL_EDITS)
+    if unknown:
+        raise ValueError(f"unknown Fetch model edits {sorted(unknown)}; valid: {', '.join(MODEL_EDITS)}")
+    spec = reference_spec(task)
+    for name, edit in MODEL_EDITS.items():
+        if edits is None or name in edits:
+            edit(spec, task, config)
     return spec
 
 

@@ -108,6 +108,17 @@ class Oracle:
         self._stderr.close()
 
 
+def ensure_oracle_python() -> str:
+    """The oracle venv's python (``$MJXRL_ORACLE_PYTHON``, else the cached venv, made on
+    first use): for scripts outside pytest, e.g. ``benchmarks/fidelity.py``."""
+    python = os.environ.get("MJXRL_ORACLE_PYTHON")
+    if python:
+        return python
+    if not _venv_python(CACHED_VENV).exists():
+        _create_venv(CACHED_VENV)
+    return str(_venv_python(CACHED_VENV))
+
+
 @pytest.fixture(scope="session")
 def oracle_python() -> str:
     """The oracle venv's python: ``$MJXRL_ORACLE_PYTHON``, else the cached venv (made
