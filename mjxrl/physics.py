@@ -100,8 +100,8 @@ def resolve_impl(impl: str, device: str | None = None) -> str:
 # XLA:CPU's fusion emitters (its default) compile some MJX-JAX graphs (deep kinematic chains:
 # the Jaco arm, PegInsertion's chain string) into code that runs orders of magnitude slower;
 # but PPO on native physics trains slower without them (the networks' updates), so the flag is
-# for processes that run MJX-JAX on a CPU only (the xla_cpu_flags benchmark notes). CPU only;
-# no effect on GPUs.
+# for processes that run MJX-JAX on a CPU only (`benchmarks/notes/pixel_env_throughput.md`,
+# "XLA:CPU fusion emitters"). CPU only; no effect on GPUs.
 CPU_XLA_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 

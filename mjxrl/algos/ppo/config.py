@@ -43,8 +43,8 @@ class PPOConfig:
     # at every minibatch step with the current critic, normalised per minibatch: the critic
     # gets a fresh lambda-return backup every step instead of one per update, which matters
     # at long horizons (discount 0.995) with few updates; "batch" once per update with the
-    # rollout's critic, normalised over the batch (the advantages A/B on the main job is in the
-    # train_throughput benchmark notes)
+    # rollout's critic, normalised over the batch (the A/B on the main job:
+    # `benchmarks/notes/main_job.md`)
     advantages: Literal["batch", "minibatch"] = "minibatch"
     normalize_observations: bool = True
     max_grad_norm: float = 1.0
