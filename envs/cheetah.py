@@ -7,14 +7,14 @@ Newton converges in a few iterations, so the parity test against the suite passe
 these limits, while MJX step time grows with them (config fields
 ``solver_iterations``/``ls_iterations``). On MJX-JAX the line search ends within 4
 iterations: ``ls_iterations=4`` gives the same trajectories (``tests/test_native.py``
-compares MJX-JAX at 4/4 with native at 4/8; median deviation 1.8e-6 from MJX's own 4/8 at
-2048 envs) and steps 26 % faster on an H200 (``benchmarks/results/h200/solver_settings-cheetah.json``),
-because under ``vmap`` MJX runs every line-search iteration. MuJoCo's C line search
+compares MJX-JAX at 4/4 with native at 4/8) and steps faster on a GPU
+(``benchmarks/results/h200/solver_settings-cheetah.json``), because under ``vmap`` MJX runs
+every line-search iteration. MuJoCo's C line search
 sometimes needs more than 4 (deviations up to 0.03 in 50 steps), so the default stays 8.
 MJX collision is limited to the 4 nearest geom
 pairs and 6 contact points (``max_geom_pairs``/``max_contact_points``, as Playground):
-MJX-JAX otherwise carries all 35 candidate contacts through the solver every step,
-2.6x slower on the CPU (benchmarks/notes/train_throughput.md), with the same trajectories in the parity
+MJX-JAX otherwise carries all 35 candidate contacts through the solver every step, several
+times slower (``benchmarks/notes/train_throughput.md``), with the same trajectories in the parity
 test (the active contacts are always among the nearest).
 
 Task (as ``dm_control.suite.cheetah.run``):

@@ -57,7 +57,7 @@ Deviations from the reference model (all for MJX; the same model on every backen
     boxes keep the reference's 0.001, except the fingers in Slide (0: MJX-JAX has no
     margin for box-mesh pairs, and the puck is a mesh).
   * Static bodies are fused into the world (``compiler.fusestatic``): 33 -> 17 bodies,
-    which makes MJX's level-by-level kinematics 2x cheaper to compile and 6x to run.
+    which makes MJX's level-by-level kinematics cheaper to compile and to run.
   * Slide's puck keeps the reference's cylinder (radius 0.025, half-height 0.02, mass 2,
     friction 0.1/0.005/0.0001), which rests on the table-top plane; MJX-JAX cannot
     collide a cylinder with the finger boxes, so the fingers hit a massless convex

@@ -48,9 +48,9 @@ Deviations from the reference model (the same model on every backend):
     over envs of the max over 20 random-action steps), fingertips by 1.6 cm.
     ``finger_contacts=True`` keeps the 19 pairs (still nothing else collides): then our
     model steps bit-identically to the reference XML in MuJoCo 4.0.1 (and 4.0.1 matches
-    3.3.7 to 1e-15), joints within 3e-5 rad of the oracle (median); it compiles in 24 s
-    instead of 16 s on a 2-core CPU and steps ~20% slower. The expert reaches 0.91
-    without contacts, 0.59 with them (``mjxrl.envs.shadow_hand_expert``).
+    3.3.7 to 1e-15), joints within 3e-5 rad of the oracle (median); it compiles and steps
+    slower (``benchmarks/notes/backend_agreement.md``). The expert reaches 0.91 without
+    contacts, 0.59 with them (``mjxrl.envs.shadow_hand_expert``).
   * Sensors are deleted (the 24 joint-position sensors duplicate qpos; the 5 touch
     sensors need contacts). Observations never read them.
   * Static bodies are fused into the world (``compiler.fusestatic``): the forearm mount
@@ -66,11 +66,10 @@ Why a naive MJX-JAX port did not compile: MJX-JAX rejects the 0.0005 margins of 
 collision geoms outright (box-mesh margin not implemented), and with the margins zeroed
 but the reference's collision bits kept it builds a collision function for every
 candidate geom pair the broad phase allows (the hand's capsules, boxes and the
-forearm's convex mesh against the floor and each other): 724 constraint rows, 44 s to
-compile and 138 ms per control step for one env on a 2-core CPU. With only the 19
-explicit pairs: 112 rows, 24 s, 9 ms (``benchmarks/notes/backend_agreement.md``, HandReach). On an H100 the
-default model compiles in 15 s and steps 4096 envs at 40K env steps/s (1.78x native
-MuJoCo on that machine's 16 cores; ``benchmarks/results/h100/mjx_throughput-fetch.json``).
+forearm's convex mesh against the floor and each other): several times the constraint
+rows of the 19 explicit pairs, with a compile and a step to match
+(``benchmarks/notes/backend_agreement.md``, HandReach; GPU rates of the default model:
+``benchmarks/notes/mjx_throughput.md``).
 """
 
 from __future__ import annotations
