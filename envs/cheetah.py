@@ -151,16 +151,7 @@ class CheetahRun(core.Env):
 
     def from_data(self, data, key: jax.Array) -> core.EnvState:
         """An episode start at a given physics state (exact resets, parity tests)."""
-        return core.EnvState(
-            data=data,
-            obs=self._obs(data),
-            reward=jnp.zeros(()),
-            terminated=jnp.zeros((), bool),
-            truncated=jnp.zeros((), bool),
-            t=jnp.zeros((), jnp.int32),
-            key=key,
-            metrics={"speed": data.sensordata[0]},
-        )
+        return core.EnvState.initial(data, self._obs(data), key, metrics={"speed": data.sensordata[0]})
 
     def _step(self, state: core.EnvState, action: jax.Array) -> core.EnvState:
         data = physics.step(self.physics, state.data, action)

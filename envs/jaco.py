@@ -640,17 +640,8 @@ class JacoEnv(core.Env):
         """Begin an episode at a recorded start (exact on every backend)."""
         data = physics.reset_data(self.physics, start.qpos, start.qvel, params=start.params)
         stage = self.stage(data, start.block_half)
-        return core.EnvState(
-            data=data,
-            obs=self._obs(data, start),
-            reward=jnp.zeros(()),
-            terminated=jnp.zeros((), bool),
-            truncated=jnp.zeros((), bool),
-            t=jnp.zeros((), jnp.int32),
-            key=key,
-            task=JacoTask(start=start, stage=stage, max_stage=stage),
-            metrics=self._metrics(stage, stage),
-        )
+        task = JacoTask(start=start, stage=stage, max_stage=stage)
+        return core.EnvState.initial(data, self._obs(data, start), key, task=task, metrics=self._metrics(stage, stage))
 
     def _reset(self, key: jax.Array) -> core.EnvState:
         key, sub = jax.random.split(key)

@@ -363,11 +363,8 @@ class PegInsertion(core.Env):
     def reset_to(self, start: PegStart, key: jax.Array) -> core.EnvState:
         """Begin an episode at a recorded start (exact on every backend)."""
         data = physics.reset_data(self.physics, start.qpos, start.qvel)
-        return core.EnvState(
-            data=data, obs=self._obs(data, start), reward=jnp.zeros(()), terminated=jnp.zeros((), bool),
-            truncated=jnp.zeros((), bool), t=jnp.zeros((), jnp.int32), key=key, task=PegTask(start),
-            metrics=self._metrics(data, jnp.zeros(())),
-        )
+        return core.EnvState.initial(data, self._obs(data, start), key, task=PegTask(start),
+                                     metrics=self._metrics(data, jnp.zeros(())))
 
     def _reset(self, key: jax.Array) -> core.EnvState:
         key, sub = jax.random.split(key)

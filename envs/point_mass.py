@@ -66,16 +66,7 @@ class PointMassEasy(core.Env):
     def from_data(self, data, key: jax.Array) -> core.EnvState:
         """An episode start at a given physics state (exact resets, parity tests)."""
         _, dist = self._reward(data)
-        return core.EnvState(
-            data=data,
-            obs=self._obs(data),
-            reward=jnp.zeros(()),
-            terminated=jnp.zeros((), bool),
-            truncated=jnp.zeros((), bool),
-            t=jnp.zeros((), jnp.int32),
-            key=key,
-            metrics={"distance": dist},
-        )
+        return core.EnvState.initial(data, self._obs(data), key, metrics={"distance": dist})
 
     def _step(self, state: core.EnvState, action: jax.Array) -> core.EnvState:
         data = physics.step(self.physics, state.data, action)
