@@ -69,7 +69,38 @@ Deviations from the reference model (all for MJX; the same model on every backen
     reference runs 100/50).
   * PickAndPlace (gripper not blocked): the reference reads poses and velocities after
     ``mj_step``, i.e. one 2 ms substep before the new state; here they describe the new
-    state on every task (as after the forward pass of the blocked-gripper tasks).
+    state on every task (as after the forward pass of the blocked-gripper tasks). The
+    mocap is then anchored on the new pose too, where the reference's is one substep old.
+
+Each deviation is an entry of :data:`MODEL_EDITS` (``build_spec(task, config, edits)``
+applies any subset), so its effect can be measured on the reference model itself.
+
+Fidelity to the reference (``python -m benchmarks fidelity``: 200 episodes from the
+reference's own resets, the scripted expert; ``benchmarks/results/cpu-2core/fidelity.json``,
+``benchmarks/notes/fidelity.md``). "Version" is gymnasium-robotics on MuJoCo 3.3.7 against
+its unmodified model stepped the same way on the installed MuJoCo; "edits" is that against
+mjxrl's model. Expert success, closed loop (reference / its model on this MuJoCo / mjxrl)
+and with mjxrl's expert actions replayed open loop (mjxrl's own / its model here /
+reference), and the object's median final distance under the reference's actions:
+
+============  =====================  =====================  ===============  =============
+task          closed loop            mjxrl's actions        object: version  object: edits
+============  =====================  =====================  ===============  =============
+Push          0.920 / 0.885 / 0.915  0.915 / 0.870 / 0.755  13.3 mm          6.4 mm
+PickAndPlace  0.990 / 0.975 / 0.965  0.965 / 0.965 / 0.965  3.9 mm           5.0 mm
+Slide         0.255 / 0.350 / 0.410  0.410 / 0.315 / 0.145  57 mm            21 mm
+============  =====================  =====================  ===============  =============
+
+So the MuJoCo version accounts for most of the replay gap (Push 11.5 of 16 points, Slide
+17 of 26.5). mjxrl's share: on Push it is the fixed base alone (every other edit leaves the
+pushed object where it was, to 0.1 mm): the reference's base mesh rests in the floor on its
+damped slides, and turning just that contact off moves the object as far (6.1 mm) and the
+replays by as much (2.5-3.5 points) as fixing the base; closed loop mjxrl's expert succeeds
+as often as the reference's (0.915 vs 0.92). On PickAndPlace the model edits move the object
+0.5 mm; the rest is the substep-old mocap anchor above, with no effect on success. On Slide
+the fixed base and the puck striker (MJX-JAX cannot collide a cylinder with a box) each move
+the chaotic slide by centimetres; open-loop replays there swing by several points with any
+change (the base contact alone: 4 points).
 """
 
 from __future__ import annotations
