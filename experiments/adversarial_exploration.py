@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from mjxrl import checkpoint, files, loops
+from mjxrl import checkpoint, core, files, loops
 from mjxrl import config as config_lib
 from mjxrl.algos import exploration as ae
 from mjxrl.algos import inverse_dynamics as idm
@@ -75,9 +75,11 @@ def quick_budget() -> Budget:
 
 
 def task_config(budget: Budget, task: str) -> ae.ExplorationConfig:
-    """The budget's config; HandReach's warm-up stays 30K in the full budget (paper)."""
+    """The budget's config; its warm-up applies only to tasks whose env warms its collectors
+    up (``exploration_warmup``: HandReach, whose warm-up stays 30K in the full budget, as in
+    the paper)."""
     cfg = budget.config
-    if cfg.warmup_samples >= 0 and task != "HandReach":
+    if cfg.warmup_samples >= 0 and not getattr(core.make(task, impl="native"), "exploration_warmup", 0):
         cfg = dataclasses.replace(cfg, warmup_samples=0)
     return cfg
 
