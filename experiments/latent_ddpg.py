@@ -53,7 +53,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mjxrl import checkpoint, core, demos as demos_lib, loops
+from mjxrl import checkpoint, core, experts, loops
+from mjxrl import demos as demos_lib
 from mjxrl.algos.ddpg import noise
 from mjxrl.algos.latent import models
 
@@ -158,8 +159,10 @@ def random_frames(env: core.Env, episodes: int, key: jax.Array, sigma: float = 0
 
 
 def encoder_data(task: str, episodes: int, seed: int = 0) -> np.ndarray:
-    """The autoencoder's training frames ``[N, T + 1, H, W, 3]`` for ``task`` (module docstring)."""
-    if task == "PegInsertion":
+    """The autoencoder's training frames ``[N, T + 1, H, W, 3]`` for ``task`` (module docstring):
+    a task with a scripted expert (PegInsertion) records its demo preset's episodes, the others
+    (cheetah) random-action episodes."""
+    if task in experts.available():
         env = core.make(task)
         preset = demos_lib.preset(task)
         demos, _ = demos_lib.collect(env, episodes, seed=seed, verbose=False, expert_noise=preset.expert_noise,
