@@ -6,11 +6,16 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import pathlib
+import sys
 
 import pytest
 
-from benchmarks import __main__ as runner
-from benchmarks import common, presets
+# the benchmarks package is not installed: the repository root goes last on the path, so the
+# installed mjxrl (with its mjxrl.envs mapping) still wins over the source folder
+sys.path.append(str(pathlib.Path(__file__).resolve().parents[1]))
+from benchmarks import __main__ as runner  # noqa: E402
+from benchmarks import common, presets  # noqa: E402
 
 
 def test_every_suite_step_names_a_module_that_exists():
