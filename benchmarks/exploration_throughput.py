@@ -24,11 +24,11 @@ import time
 import jax
 import numpy as np
 
-from benchmarks.common import add_output_arguments, output_path, write_rows
+from benchmarks.common import add_output_arguments, median_time, output_path, write_rows
 from mjxrl import config as config_lib
 from mjxrl import loops
 from mjxrl.algos import exploration as ae
-from mjxrl.algos.exploration import program as ae_program
+from mjxrl.algos.exploration.program import inverse_model  # the package re-exports `program`, the function
 from mjxrl.algos import inverse_dynamics as idm
 
 def stepped_episode_losses(state, config, states, actions, params=None):
@@ -52,16 +52,6 @@ QUICK = ae.ExplorationConfig(model_batches_per_episode=5, train_demos=200, eval_
                              model=idm.InverseDynamicsConfig(hidden=(64, 64, 64), lstm_size=64))
 
 
-def _time(fn, *args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))  # compile + warm
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
-
-
 PARTS = ("collect", "update", "model_update", "evaluate", "chunk")
 
 
@@ -79,12 +69,12 @@ def profile(env_id: str, overrides: dict, seeds: int, num_envs: int, repeats: in
     collect = jax.jit(jax.vmap(lambda ts: loops.collect(setup, ts, (loops.SEED_AXIS,))[0], axis_name=loops.SEED_AXIS))
     batch = jax.block_until_ready(collect(state))
     keys = jax.random.split(jax.random.PRNGKey(1), seeds)
-    model = ae_program.inverse_model(setup.config.learner, setup.env, setup.config.train)  # its with_model part
+    model = inverse_model(setup.config.learner, setup.env, setup.config.train)  # its with_model part
     timers = {
-        "collect": lambda: _time(collect, state, repeats=repeats),
-        "update": lambda: _time(seeds_map(learner.update), state.learner, batch, keys, repeats=repeats),
-        "model_update": lambda: _time(seeds_map(model.update), state.learner.model, batch, keys, repeats=repeats),
-        "evaluate": lambda: _time(jax.jit(jax.vmap(lambda s: loops.evaluate(setup, s, jax.random.PRNGKey(0)))),
+        "collect": lambda: median_time(collect, state, repeats=repeats),
+        "update": lambda: median_time(seeds_map(learner.update), state.learner, batch, keys, repeats=repeats),
+        "model_update": lambda: median_time(seeds_map(model.update), state.learner.model, batch, keys, repeats=repeats),
+        "evaluate": lambda: median_time(jax.jit(jax.vmap(lambda s: loops.evaluate(setup, s, jax.random.PRNGKey(0)))),
                                   state.learner, repeats=repeats),
     }
     out = {f"{name}_s": timers[name]() for name in parts if name in timers}
@@ -94,7 +84,7 @@ def profile(env_id: str, overrides: dict, seeds: int, num_envs: int, repeats: in
         state, _ = chunk(loops.place(setup, state))
         jax.block_until_ready(state)
         out["chunk_compile_and_first_s"] = time.perf_counter() - t
-        out["chunk_s"] = _time(lambda s: chunk(loops.place(setup, s))[0], state, repeats=repeats)
+        out["chunk_s"] = median_time(lambda s: chunk(loops.place(setup, s))[0], state, repeats=repeats)
         out["samples_per_s"] = 4 * num_envs * 50 * seeds / out["chunk_s"]
     if "update_s" in out and "model_update_s" in out:
         out["agent_update_s"] = out["update_s"] - out["model_update_s"]
