@@ -108,6 +108,38 @@ def add_output_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--results", default=None, help="results root (default benchmarks/results)")
 
 
+def parser(doc: str | None) -> argparse.ArgumentParser:
+    """A benchmark's argument parser: ``doc`` (its module docstring) as the help text, and the
+    output arguments every benchmark takes (:func:`add_output_arguments`)."""
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_output_arguments(p)
+    return p
+
+
+class Results:
+    """A result file as it fills: each added row (with the run's ``base`` fields) is shown by
+    ``show`` and the file rewritten (:func:`write_rows`), so a run cut short keeps what it measured.
+
+    ``fields`` go to the file's header (the run's settings).
+    """
+
+    def __init__(self, path: str | os.PathLike, show: Callable[[dict[str, Any]], None],
+                 base: dict[str, Any] | None = None, **fields: Any):
+        self.path, self.show, self.base, self.fields = str(path), show, dict(base or {}), fields
+        self.rows: list[dict[str, Any]] = []
+
+    def add(self, row: dict[str, Any]) -> dict[str, Any]:
+        """Record ``row`` (after the base fields), show it, rewrite the file; returns the stored row."""
+        self.rows.append({**self.base, **row})
+        self.show(self.rows[-1])
+        write_rows(self.path, self.rows, **self.fields)
+        return self.rows[-1]
+
+    def close(self) -> None:
+        """Say where the rows went."""
+        print(f"wrote {self.path}", flush=True)
+
+
 def output_path(args: argparse.Namespace, benchmark: str) -> str:
     """The file the parsed ``args`` (see :func:`add_output_arguments`) write to."""
     if args.out:
@@ -151,25 +183,39 @@ def read_rows(path: str | os.PathLike) -> list[dict[str, Any]]:
     return data["rows"] if isinstance(data, dict) and "rows" in data else data if isinstance(data, list) else [data]
 
 
-def add_set_arguments(p: argparse.ArgumentParser, what: str = "ppo") -> None:
+def add_set_arguments(p: argparse.ArgumentParser, what: str = "ppo",
+                      sections: tuple[str, ...] = ("train", "learner", "env")) -> None:
     """``--set section.key=value`` as the CLI takes it (``train.``, ``ppo.``, ``env.``; a bare key is
     looked up in train and the learner's config), plus ``--env-set`` / ``--train-set`` for a bare key
-    of the env or train config."""
+    of the env or train config; ``sections``: the configs this benchmark has (read by :func:`parse_sets`)."""
+    names = ", ".join(f"{what if s == 'learner' else s}.*" for s in sections)
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help=f"config override as `mjxrl train --set` takes it (train.*, {what}.*, env.*)")
-    p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE", help="env config override")
-    p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE", help="train config override")
+                   help=f"config override as `mjxrl train --set` takes it ({names}; repeatable)")
+    if "env" in sections:
+        p.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE", help="env config override")
+    if "train" in sections:
+        p.add_argument("--train-set", action="append", default=[], metavar="KEY=VALUE", help="train config override")
 
 
-def parse_sets(args: argparse.Namespace, algo: str = "ppo") -> dict[str, dict[str, str]]:
+def parse_sets(args: argparse.Namespace, algo: str = "ppo", sections: tuple[str, ...] = ("train", "learner", "env")
+               ) -> dict[str, dict[str, str]]:
     """``{"train": ..., "learner": ..., "env": ...}`` string overrides from ``args``' ``--set``,
-    ``--env-set`` and ``--train-set`` (strings: :func:`mjxrl.config.replace` coerces them)."""
+    ``--env-set`` and ``--train-set`` (strings: :func:`mjxrl.config.replace` coerces them).
+
+    ``sections``: the ones this benchmark has (one that builds no env takes only the learner's);
+    an override of another is an error that says which it takes.
+    """
     from mjxrl import run_config
 
     sets = list(getattr(args, "set", []) or [])
     sets += [f"env.{kv}" for kv in getattr(args, "env_set", []) or []]
     sets += [f"train.{kv}" for kv in getattr(args, "train_set", []) or []]
-    return run_config.parse_set(sets, algo)
+    parsed = run_config.parse_set(sets, algo)
+    extra = [f"{name}.{key}" for name, over in parsed.items() if name not in sections for key in over]
+    if extra:
+        takes = ", ".join(algo if name == "learner" else name for name in sections)
+        raise SystemExit(f"--set {', '.join(extra)}: this benchmark takes overrides of {takes} only")
+    return parsed
 
 
 def add_env_set_argument(p: argparse.ArgumentParser) -> None:

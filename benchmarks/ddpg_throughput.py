@@ -16,11 +16,11 @@ Rows (``kind``):
   paper's sizes: the cost, not the benefit, is what this row measures).
 
     python -m benchmarks.ddpg_throughput
+    python -m benchmarks.ddpg_throughput --set ddpg.batch_size=512 --variant batch512  # update rows' config
 """
 
 from __future__ import annotations
 
-import argparse
 import functools
 import os
 from typing import Any
@@ -30,8 +30,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from benchmarks.common import (add_output_arguments, device_name, median_time as _median_time, output_path,
-                               source_commit, versions, write_rows)
+from benchmarks.common import (Results, add_set_arguments, device_name, median_time as _median_time, output_path,
+                               parse_sets, parser, source_commit, versions)
+from mjxrl import config as config_lib
 from mjxrl import nets, program
 from mjxrl.algos import ddpg
 from mjxrl.algos.ddpg import noise
@@ -80,8 +81,10 @@ def bare_update(obs_size: int, cfg: ddpg.DDPGConfig):
     return run, carry
 
 
-def update_row(obs_size: int, grad_steps: int, batch: int) -> dict[str, Any]:
-    cfg = ddpg.DDPGConfig(batch_size=batch, normalize_observations=False)
+def update_row(obs_size: int, grad_steps: int, batch: int, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Gradient steps/s of the learner's update and of :func:`bare_update` on the same minibatches
+    (``overrides``: :class:`~mjxrl.algos.ddpg.DDPGConfig` fields, applied to both sides)."""
+    cfg = config_lib.replace(ddpg.DDPGConfig(batch_size=batch, normalize_observations=False), overrides, what="ddpg")
     learner = ddpg.make(cfg, {"state": jax.ShapeDtypeStruct((obs_size,), jnp.float32)}, ACTION_SIZE)
     state = learner.init(jax.random.PRNGKey(0))
     samples = _samples(obs_size, grad_steps, batch)
@@ -94,7 +97,8 @@ def update_row(obs_size: int, grad_steps: int, batch: int) -> dict[str, Any]:
         rounds["ours"].append(grad_steps / _time(ours_fn, state))
         rounds["bare"].append(grad_steps / _time(bare_fn, carry, samples))
     ours, bare = float(np.median(rounds["ours"])), float(np.median(rounds["bare"]))
-    return {"kind": "update", "obs_size": obs_size, "grad_steps": grad_steps, "batch": batch, "hidden": "400-300",
+    return {"kind": "update", "obs_size": obs_size, "grad_steps": grad_steps, "batch": cfg.batch_size,
+            "hidden": "-".join(map(str, cfg.critic_hidden)), "ddpg_overrides": dict(overrides or {}),
             "ours_grad_steps_per_s": ours, "reference_grad_steps_per_s": bare,
             "ratio": float(np.median(np.asarray(rounds["ours"]) / np.asarray(rounds["bare"]))),
             "reference": "the same DDPG step written directly (flax MLPs, optax.adam, lax.scan)",
@@ -156,34 +160,30 @@ def _print(r: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON (rewritten after every row)."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_output_arguments(p)
+    p = parser(__doc__)
     p.add_argument("--grad-steps", type=int, default=64, help="gradient steps per timed update")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--envs", default="8,64,256", help="env batches of the exploration rows")
     p.add_argument("--horizons", default="1,5,10", help="planning horizons of the exploration rows")
     p.add_argument("--linesearch-steps", default="8,20", help="line-search bounds of the exploration rows (optax: 20)")
     p.add_argument("--plan-batches", default="0,1", help="envs planned per vmap (0: all) in the exploration rows")
+    add_set_arguments(p, "ddpg", sections=("learner",))
     args = p.parse_args(argv)
     args.out = output_path(args, "ddpg_throughput")
+    overrides = parse_sets(args, "ddpg", sections=("learner",))["learner"]
     base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(),
             "commit": source_commit()}
     print(f"device: {base['device']}  cores: {os.cpu_count()}", flush=True)
-    rows: list[dict[str, Any]] = []
-
-    def add(row):
-        rows.append(dict(base, **row))
-        _print(rows[-1])
-        write_rows(args.out, rows)
-
+    results = Results(args.out, _print, base)
+    add = results.add
     for obs_size in (17, 60):
-        add(update_row(obs_size, args.grad_steps, args.batch))
+        add(update_row(obs_size, args.grad_steps, args.batch, overrides))
     for n in [int(x) for x in args.envs.split(",") if x]:
         for h in [int(x) for x in args.horizons.split(",") if x]:
             for ls in [int(x) for x in args.linesearch_steps.split(",") if x]:
                 for b in [int(x) for x in args.plan_batches.split(",") if x]:
                     add(explore_row(n, h, linesearch_steps=ls, plan_batch=b))
-    print(f"wrote {args.out}")
+    results.close()
 
 
 if __name__ == "__main__":

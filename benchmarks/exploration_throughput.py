@@ -11,6 +11,9 @@ loss: the whole flax network stepped inside the time loop (``episode_losses`` be
 FC stack, gate inputs and head were batched over time)::
 
     python -m benchmarks.exploration_throughput
+    python -m benchmarks.exploration_throughput --set exploration.model.lstm_size=128 --set env.reward_type=dense
+
+``--set`` (``exploration.*``, ``train.*``, ``env.*``) applies to every variant.
 """
 
 from __future__ import annotations
@@ -20,11 +23,11 @@ import dataclasses
 import json
 import sys
 import time
+from typing import Any
 
 import jax
-import numpy as np
 
-from benchmarks.common import add_output_arguments, median_time, output_path, write_rows
+from benchmarks.common import add_output_arguments, add_set_arguments, median_time, output_path, parse_sets, write_rows
 from mjxrl import config as config_lib
 from mjxrl import loops
 from mjxrl.algos import exploration as ae
@@ -56,12 +59,18 @@ PARTS = ("collect", "update", "model_update", "evaluate", "chunk")
 
 
 def profile(env_id: str, overrides: dict, seeds: int, num_envs: int, repeats: int, impl: str,
-            base: ae.ExplorationConfig = QUICK, parts: tuple[str, ...] = PARTS) -> dict:
-    """Median seconds of each piece of one round (all seeds), and samples/s of a 4-round chunk."""
+            base: ae.ExplorationConfig = QUICK, parts: tuple[str, ...] = PARTS,
+            train_over: dict[str, Any] | None = None, env_over: dict[str, Any] | None = None) -> dict:
+    """Median seconds of each piece of one round (all seeds), and samples/s of a 4-round chunk.
+
+    ``overrides``: the variant's exploration fields on top of ``base``; ``train_over`` /
+    ``env_over``: the run's ``--set train.*`` / ``env.*``.
+    """
     cfg = config_lib.replace(base, overrides, what="exploration")
     config = loops.make_config({"env_id": env_id, "algo": "exploration", "num_envs": num_envs, "num_seeds": seeds,
-                                "total_steps": 4 * num_envs * 50, "iterations_per_chunk": 4, "impl": impl},
-                               config_lib.to_dict(cfg))
+                                "total_steps": 4 * num_envs * 50, "iterations_per_chunk": 4, "impl": impl,
+                                **(train_over or {})},
+                               config_lib.to_dict(cfg), env_over)
     setup = loops.build(config)
     state = loops.init_states(setup)
     learner = setup.program.learner
@@ -106,27 +115,31 @@ def main(argv=None) -> int:
     p.add_argument("--demos", type=int, default=0, help="train and held-out demonstrations each (0: 200 / 50)")
     p.add_argument("--parts", default=",".join(PARTS), help=f"what to time, from {', '.join(PARTS)}")
     add_output_arguments(p)
+    add_set_arguments(p, "exploration")
     args = p.parse_args(argv)
+    sets = parse_sets(args, "exploration")
     args.out = output_path(args, "exploration_throughput")
     if args.seeds < 2:
         p.error("--seeds must be >= 2 (the pieces are timed vmapped over a seed axis)")
     base = ae.ExplorationConfig() if args.paper else QUICK
     if args.demos:
         base = dataclasses.replace(base, train_demos=args.demos, eval_demos=args.demos)
+    base = config_lib.replace(base, sets["learner"], what="exploration")  # every variant's base
     parts = tuple(x for x in args.parts.split(",") if x)
     rows = []
     batched = idm.episode_losses
     for variant in args.variants.split(";"):
         overrides = dict(kv.split("=", 1) for kv in variant.split(",") if kv and kv != "stepped")
         idm.episode_losses = stepped_episode_losses if "stepped" in variant.split(",") else batched
-        res = profile(args.env_id, overrides, args.seeds, args.num_envs, args.repeats, args.impl, base, parts)
+        res = profile(args.env_id, overrides, args.seeds, args.num_envs, args.repeats, args.impl, base, parts,
+                      sets["train"], sets["env"])
         rows.append({"variant": variant, **res})
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-        _report(args, base, rows)  # after every variant, so a run cut short keeps what it measured
+        _report(args, base, rows, sets)  # after every variant, so a run cut short keeps what it measured
     return 0
 
 
-def _report(args, base, rows) -> None:
+def _report(args, base, rows, sets) -> None:
     for key in ("samples_per_s", "model_update_s"):
         if key in rows[0]:
             for r in rows:
@@ -138,7 +151,7 @@ def _report(args, base, rows) -> None:
     for r in rows:
         print(f"{r['variant']:<40}" + "".join(f"{r[c]:14.3f}" if c in r else f"{'-':>14}" for c in cols))
     write_rows(args.out, rows, env_id=args.env_id, seeds=args.seeds, paper=args.paper, config=config_lib.to_dict(base),
-               num_envs=args.num_envs)
+               num_envs=args.num_envs, train_overrides=sets["train"], env_overrides=sets["env"])
 
 
 if __name__ == "__main__":

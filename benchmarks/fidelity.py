@@ -147,14 +147,17 @@ def measure_task(env_id: str, oracle: Oracle, n: int, n_jax: int, seed: int, tou
     ref_step = oracle.step
     t0 = time.perf_counter()
     ref_actions, ref_track, ref_last = _lockstep(ref_reset, ref_step, policy, keys, steps)
-    rows["reference"] = {"success": ref_last["is_success"] > 0.5, "track": ref_track, "seconds": time.perf_counter() - t0}
+    rows["reference"] = {"success": ref_last["is_success"] > 0.5, "track": ref_track,
+                         "seconds": time.perf_counter() - t0}
     replicas = {}
     for name, edits in replica_rows(env_id):
         sim = fetch_reference.ReferenceFetch(env_id, n, edits)
         if name == "reference_xml-base_floor":  # the base mesh's contact with the floor off, nothing else
             base = sim.model.geom("robot0:base_link").id
             sim.model.geom_contype[base] = sim.model.geom_conaffinity[base] = 0
-        reset = (lambda sim=sim: sim.reset(ref0["qpos"], ref0["qvel"], ref0["goal"], float(ref0["time"][0])))
+        def reset(sim=sim):
+            return sim.reset(ref0["qpos"], ref0["qvel"], ref0["goal"], float(ref0["time"][0]))
+
         t0 = time.perf_counter()
         _, tr, _ = _lockstep(reset, sim.step, policy, keys, steps)
         rows[name] = {"success": sim.success(), "track": tr, "seconds": time.perf_counter() - t0}
@@ -172,8 +175,8 @@ def measure_task(env_id: str, oracle: Oracle, n: int, n_jax: int, seed: int, tou
         t0 = time.perf_counter()
         sub = jax.tree.map(lambda x: x[:k], matched_starts(env, ref0))
         runs[name] = _mjxrl_runs(env, env_id, sub, keys[:k], steps)
-        rows[name] = {"success": runs[name]["success"], "track": runs[name]["track"], "seconds": time.perf_counter() - t0,
-                      "episodes": k}
+        rows[name] = {"success": runs[name]["success"], "track": runs[name]["track"],
+                      "seconds": time.perf_counter() - t0, "episodes": k}
 
     # open-loop replays of the reference's and of mjxrl's closed-loop actions
     mjx_actions = runs["mjxrl_native"]["actions"]
@@ -227,7 +230,8 @@ def main(argv: list[str] | None = None) -> None:
     common.add_output_arguments(p)
     p.add_argument("--env-ids", default="FetchPush,FetchPickAndPlace,FetchSlide")
     p.add_argument("--episodes", type=int, default=200)
-    p.add_argument("--jax-episodes", type=int, default=8, help="episodes of the MJX-JAX row (slow on a CPU; 0: no such row)")
+    p.add_argument("--jax-episodes", type=int, default=8,
+                   help="episodes of the MJX-JAX row (slow on a CPU; 0: no such row)")
     p.add_argument("--seed", type=int, default=7000)
     p.add_argument("--touch", type=float, default=0.01, help="object displacement (m) that marks a touched episode")
     args = p.parse_args(argv)

@@ -15,6 +15,7 @@ Rows (``variant``), all measured as steady-state env steps/s of the whole traini
 Usage::
 
     python -m benchmarks.gail_throughput        # native, CPU
+    python -m benchmarks.gail_throughput --set gail.discriminator.gradient_penalty=10 --variant gp  # every row
     bash benchmarks/device.sh gpu-gail   # GPU machine: --mode gpu (MJX-JAX, 1024 envs)
 
 Target: the pixel learner >= 10K env steps/s including rendering on one H100.
@@ -22,87 +23,107 @@ Target: the pixel learner >= 10K env steps/s including rendering on one H100.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import os
-import sys
 from typing import Any
 
 import jax
 
-from benchmarks.common import add_output_arguments, device_name, output_path, source_commit, versions, write_rows
+from benchmarks.common import (Results, add_set_arguments, device_name, output_path, parse_sets, parser, source_commit,
+                               versions)
 from benchmarks.train_throughput import ours_ppo_rate, raw_step_runner
+from benchmarks.presets import as_dict
+from mjxrl import config as config_lib
 from mjxrl.algos.gail import GAILConfig
+from mjxrl.algos.ppo import PPOConfig
 
 ENV_ID = "JacoLift"
 
 
-def learner_overrides(variant: str, num_envs: int, unroll: int) -> tuple[str, dict[str, Any], dict[str, Any]]:
-    """(algo, learner overrides, env overrides) of a row; every row has ``num_envs`` sequences of ``unroll`` steps
-    per update, in 4 minibatches."""
+def row_config(variant: str, num_envs: int, unroll: int, gail_over: dict[str, str] | None = None
+               ) -> tuple[str, PPOConfig | GAILConfig, dict[str, Any]]:
+    """(algo, learner config, env overrides) of a row; every row has ``num_envs`` sequences of ``unroll``
+    steps per update, in 4 minibatches.
+
+    ``gail_over``: ``--set gail.*`` overrides; the reference's PPO takes the ``gail.ppo.*`` ones, so
+    both sides run the same PPO.
+    """
     minibatches = 4 if num_envs % 4 == 0 else 1
     batch = {"unroll_length": unroll, "batch_size": num_envs // minibatches, "num_minibatches": minibatches}
+    gail_over = dict(gail_over or {})
     if variant == "ppo_state":  # GAIL's PPO defaults (its initial action std; a noisier arm costs more physics)
-        return "ppo", {**batch, "policy_obs_key": "state", "value_obs_key": "state",
-                       "init_std": GAILConfig().ppo.init_std}, {"pixels": False}
-    gail = {f"ppo.{k}": v for k, v in batch.items()} | {"num_demos": 20}
-    if variant == "gail_state":
-        return "gail", gail, {"pixels": False}
+        ppo = PPOConfig(**batch, policy_obs_key="state", value_obs_key="state", init_std=GAILConfig().ppo.init_std)
+        ppo_over = {k.split(".", 1)[1]: v for k, v in gail_over.items() if k.startswith("ppo.")}
+        return "ppo", config_lib.replace(ppo, ppo_over, what="gail.ppo"), {"pixels": False}
+    gail = GAILConfig(num_demos=20, ppo=dataclasses.replace(GAILConfig().ppo, **batch))
     if variant == "gail_pixels":
-        return "gail", gail | {"ppo.policy_pixels_key": "pixels", "ppo.policy_obs_key": "proprio",
-                               "ppo.recurrent": True, "ppo.value_obs_key": "state",
-                               "ppo.aux_obs_key": "aux_target"}, {"pixels": True}
-    raise ValueError(f"unknown variant {variant!r}; valid: ppo_state, gail_state, gail_pixels")
+        gail = dataclasses.replace(gail, ppo=dataclasses.replace(
+            gail.ppo, policy_pixels_key="pixels", policy_obs_key="proprio", recurrent=True, value_obs_key="state",
+            aux_obs_key="aux_target"))
+    elif variant != "gail_state":
+        raise ValueError(f"unknown variant {variant!r}; valid: ppo_state, gail_state, gail_pixels")
+    return "gail", config_lib.replace(gail, gail_over, what="gail"), {"pixels": variant == "gail_pixels"}
 
 
-def train_row(variant: str, num_envs: int, unroll: int, impl: str, chunks: int) -> dict[str, Any]:
-    """One learner's steady-state training rate."""
-    algo, learner, env = learner_overrides(variant, num_envs, unroll)
+def train_row(variant: str, num_envs: int, unroll: int, impl: str, chunks: int,
+              sets: dict[str, dict[str, str]] | None = None) -> dict[str, Any]:
+    """One learner's steady-state training rate (``sets``: :func:`benchmarks.common.parse_sets` of ``--set``)."""
+    sets = sets or {"train": {}, "learner": {}, "env": {}}
+    algo, learner, env = row_config(variant, num_envs, unroll, sets["learner"])
+    env = {**sets["env"], **env}
     res = ours_ppo_rate(num_envs, learner, chunks=chunks, impl=impl, env_over=env,
-                        train_over={"algo": algo, "eval_envs": 1}, env_id=ENV_ID)
+                        train_over={"eval_envs": 1, **sets["train"], "algo": algo}, env_id=ENV_ID)
     return {"kind": "train", "variant": variant, "algo": algo, "num_envs": num_envs, "unroll": unroll, "impl": impl,
-            "learner_overrides": learner, "env_overrides": env, **res}
+            "learner_config": as_dict(learner), "set": {k: v for k, v in sets.items() if v}, "env_overrides": env,
+            **res}
 
 
-def rollout_row(num_envs: int, steps: int, impl: str) -> dict[str, Any]:
+def rollout_row(num_envs: int, steps: int, impl: str, env_over: dict[str, Any] | None = None) -> dict[str, Any]:
     """Pixel env steps/s with random actions (best of two timed runs after the warm-up)."""
-    run, compile_s = raw_step_runner(num_envs, steps, impl, env_id=ENV_ID, env_over={"pixels": True})
+    run, compile_s = raw_step_runner(num_envs, steps, impl, env_id=ENV_ID,
+                                     env_over={**(env_over or {}), "pixels": True})
     return {"kind": "rollout", "variant": "ppo_pixels_rollout", "num_envs": num_envs, "steps": steps, "impl": impl,
             "steps_per_s": num_envs * steps / min(run(), run()), "compile_s": compile_s}
 
 
+def _print(r: dict[str, Any]) -> None:
+    rel = f"  {r['vs_ppo_state']:.3f}x ppo_state" if "vs_ppo_state" in r else ""
+    print(f"{r['variant']:>20} {r['num_envs']:>5} envs  {r['steps_per_s']:>10,.0f} env steps/s{rel}  "
+          f"compile {r['compile_s']:.0f}s", flush=True)
+
+
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON (rewritten after every row)."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_output_arguments(p)
+    p = parser(__doc__)
     p.add_argument("--mode", choices=("cpu", "gpu"), default="cpu")
     p.add_argument("--envs", type=int, default=0, help="envs of every row (cpu 8, gpu 1024)")
     p.add_argument("--unroll", type=int, default=0, help="steps per sequence (cpu 10, gpu 50: the paper's K)")
     p.add_argument("--chunks", type=int, default=2, help="timed training chunks per row")
     p.add_argument("--variants", default="ppo_state,gail_state,gail_pixels,ppo_pixels_rollout")
+    add_set_arguments(p, "gail")
     args = p.parse_args(argv)
     args.out = output_path(args, "gail_throughput")
+    sets = parse_sets(args, "gail")
     gpu = args.mode == "gpu"
     impl = "jax" if gpu else "native"
     n = args.envs or (1024 if gpu else 8)
     unroll = args.unroll or (50 if gpu else 10)
     base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(),
-            "commit": source_commit(), "cores": os.cpu_count(),
-            "command": " ".join(["python -m benchmarks.gail_throughput"] + (sys.argv[1:] if argv is None else argv))}
+            "commit": source_commit(), "cores": os.cpu_count()}
     print(f"device: {base['device']}", flush=True)
-    rows: list[dict[str, Any]] = []
+    results = Results(args.out, _print, base)
     reference = None
     for variant in [v for v in args.variants.split(",") if v]:
-        row = rollout_row(n, unroll, impl) if variant == "ppo_pixels_rollout" else train_row(variant, n, unroll, impl,
-                                                                                                  args.chunks)
+        if variant == "ppo_pixels_rollout":
+            row = rollout_row(n, unroll, impl, sets["env"])
+        else:
+            row = train_row(variant, n, unroll, impl, args.chunks, sets)
         if variant == "ppo_state":
             reference = row["steps_per_s"]
         if reference:
             row["vs_ppo_state"] = row["steps_per_s"] / reference
-        rows.append(dict(base, **row))
-        write_rows(args.out, rows)
-        rel = f"  {row['vs_ppo_state']:.3f}x ppo_state" if "vs_ppo_state" in row else ""
-        print(f"{variant:>20} {n:>5} envs  {row['steps_per_s']:>10,.0f} env steps/s{rel}  "
-              f"compile {row['compile_s']:.0f}s", flush=True)
+        results.add(row)
+    results.close()
 
 
 if __name__ == "__main__":

@@ -20,12 +20,12 @@ Rows (``kind``):
 Usage::
 
     python -m benchmarks.jaco_throughput --mode cpu
+    python -m benchmarks.jaco_throughput --set fingertip_spheres=0 --variant capsules  # every side's env config
     bash benchmarks/device.sh gpu-jaco  # GPU machine: --mode gpu
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -37,7 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import add_output_arguments, block, device_name, output_path, start_states, versions, write_rows
+from benchmarks.common import (Results, add_env_set_argument, block, device_name, output_path, parse_env_sets, parser,
+                               source_commit, start_states, versions)
 from benchmarks.native_throughput import measure
 from benchmarks.train_throughput import raw_step_runner
 from mjxrl import native, render
@@ -45,26 +46,20 @@ from mjxrl import native, render
 STATE_ONLY = {"pixels": False}
 
 
-def source_commit() -> str:
-    """The checkout's commit, ``+dirty`` when tracked files differ from it; ``unknown`` outside git."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
-                               check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head + ("+dirty" if dirty else "")
+def _with(env_over: dict[str, Any] | None, **fixed: Any) -> dict[str, Any]:
+    """The user's env overrides (``--set``) with what a side fixes (``pixels``) on top."""
+    return {**(env_over or {}), **fixed}
 
 
 def sparse_render_runner(num_envs: int, steps: int, render_every: int, impl: str, threads: int = 0, seed: int = 0,
-                         env_id: str = "JacoLift"):
+                         env_id: str = "JacoLift", env_over: dict[str, Any] | None = None):
     """A timed runner of state-only env steps with one frame of the env's camera every
     ``render_every`` steps (``steps`` a multiple of it), and its compile time; like
     :func:`raw_step_runner` (same start states and action stream), the last frame carried."""
     import mjxrl
 
-    env = mjxrl.make(env_id, impl=impl, threads=threads, **STATE_ONLY)
-    pix = mjxrl.make(env_id, impl=impl, threads=threads, pixels=True)  # the scene the pixel env renders
+    env = mjxrl.make(env_id, impl=impl, threads=threads, **_with(env_over, pixels=False))
+    pix = mjxrl.make(env_id, impl=impl, threads=threads, **_with(env_over, pixels=True))  # the scene it renders
     scene = pix.scene
     key = jax.random.split(jax.random.PRNGKey(seed))[0]
     state = start_states(env, num_envs, seed)
@@ -99,14 +94,17 @@ def sparse_render_runner(num_envs: int, steps: int, render_every: int, impl: str
     return run, compile_s
 
 
-def pixel_row(num_envs: int, steps: int, render_every: int, impl: str, rounds: int, threads: int = 0) -> dict[str, Any]:
+def pixel_row(num_envs: int, steps: int, render_every: int, impl: str, rounds: int, threads: int = 0,
+              env_over: dict[str, Any] | None = None) -> dict[str, Any]:
     """JacoLift pixels every step, pixels every ``render_every`` steps and physics only,
     alternating ``rounds`` rounds; rates are medians, ratios medians of per-round ratios."""
     steps = max(render_every, steps - steps % render_every)
     sides = {
-        "pixels": raw_step_runner(num_envs, steps, impl, threads, env_id="JacoLift", env_over={"pixels": True}),
-        "pixels_sparse": sparse_render_runner(num_envs, steps, render_every, impl, threads),
-        "physics": raw_step_runner(num_envs, steps, impl, threads, env_id="JacoLift", env_over=STATE_ONLY),
+        "pixels": raw_step_runner(num_envs, steps, impl, threads, env_id="JacoLift",
+                                  env_over=_with(env_over, pixels=True)),
+        "pixels_sparse": sparse_render_runner(num_envs, steps, render_every, impl, threads, env_over=env_over),
+        "physics": raw_step_runner(num_envs, steps, impl, threads, env_id="JacoLift",
+                                   env_over=_with(env_over, pixels=False)),
     }
     rates: dict[str, list[float]] = {k: [] for k in sides}
     for _ in range(rounds):
@@ -126,16 +124,16 @@ def pixel_row(num_envs: int, steps: int, render_every: int, impl: str, rounds: i
     }
 
 
-def native_rate(env_id: str, num_envs: int, steps: int) -> dict[str, Any]:
+def native_rate(env_id: str, num_envs: int, steps: int, env_over: dict[str, Any] | None = None) -> dict[str, Any]:
     """Native state-only rate on every CPU core (best of two runs after the warm-up)."""
-    run, compile_s = raw_step_runner(num_envs, steps, "native", env_id=env_id, env_over=STATE_ONLY)
+    run, compile_s = raw_step_runner(num_envs, steps, "native", env_id=env_id, env_over=_with(env_over, pixels=False))
     return {"rate": num_envs * steps / min(run(), run()), "compile_s": compile_s, "threads": native.default_threads()}
 
 
-def native_reference(env_id: str, num_envs: int, steps: int) -> dict[str, Any]:
+def native_reference(env_id: str, num_envs: int, steps: int, env_over: dict[str, Any] | None = None) -> dict[str, Any]:
     """:func:`native_rate` in a subprocess with JAX on the CPU (this process holds the GPU)."""
     code = ("import json; from benchmarks.jaco_throughput import native_rate; "
-            f"print(json.dumps(native_rate({env_id!r}, {num_envs}, {steps})))")
+            f"print(json.dumps(native_rate({env_id!r}, {num_envs}, {steps}, {dict(env_over or {})!r})))")
     out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ, JAX_PLATFORMS="cpu"), capture_output=True,
                          text=True, check=True)
     res = json.loads(out.stdout.strip().splitlines()[-1])
@@ -143,13 +141,14 @@ def native_reference(env_id: str, num_envs: int, steps: int) -> dict[str, Any]:
             "reference": "native MuJoCo (mujoco.batch, pixels=False) on this machine's CPU cores, same start states"}
 
 
-def mjx_row(env_id: str, num_envs: int, steps: int, reference: bool) -> dict[str, Any]:
+def mjx_row(env_id: str, num_envs: int, steps: int, reference: bool,
+            env_over: dict[str, Any] | None = None) -> dict[str, Any]:
     """MJX-JAX state-only rate on the default device (best of two runs), with the native reference."""
-    run, compile_s = raw_step_runner(num_envs, steps, "jax", env_id=env_id, env_over=STATE_ONLY)
+    run, compile_s = raw_step_runner(num_envs, steps, "jax", env_id=env_id, env_over=_with(env_over, pixels=False))
     row = {"kind": "mjx", "env_id": env_id, "impl": "jax", "num_envs": num_envs, "steps": steps,
            "ours_steps_per_s": num_envs * steps / min(run(), run()), "ours_compile_s": compile_s}
     if reference:
-        row.update(native_reference(env_id, num_envs, steps))
+        row.update(native_reference(env_id, num_envs, steps, env_over))
         row["ratio"] = row["ours_steps_per_s"] / row["reference_steps_per_s"]
     return row
 
@@ -176,8 +175,7 @@ def _print(r: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON (rewritten after every row)."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_output_arguments(p)
+    p = parser(__doc__)
     p.add_argument("--mode", choices=("cpu", "gpu"), default="cpu")
     p.add_argument("--env-ids", default="JacoLift,JacoStack")
     p.add_argument("--envs", default="", help="state-only env counts (cpu: 64,256; gpu: 4096)")
@@ -188,8 +186,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--pixel-steps", type=int, default=0, help="timed steps per pixel run (cpu: 8; gpu: 20)")
     p.add_argument("--render-every", type=int, default=4, help="control steps per frame of the sparse pixel side")
     p.add_argument("--no-reference", action="store_true", help="gpu: skip the native CPU reference")
+    add_env_set_argument(p)
     args = p.parse_args(argv)
     args.out = output_path(args, "jaco_throughput")
+    env_over = parse_env_sets(args.set)
     gpu = args.mode == "gpu"
     envs = [int(x) for x in (args.envs or ("4096" if gpu else "64,256")).split(",") if x]
     pixel_envs = [int(x) for x in (args.pixel_envs or ("4096" if gpu else "8")).split(",") if x]
@@ -197,25 +197,22 @@ def main(argv: list[str] | None = None) -> None:
     budget = args.step_budget or (81920 if gpu else 1536)
     steps = lambda n: max(args.render_every, budget // n)  # noqa: E731
     base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(),
-            "commit": source_commit()}
+            "commit": source_commit(), "env_overrides": env_over}
     print(f"device: {base['device']}  cores: {os.cpu_count()}", flush=True)
-    rows: list[dict[str, Any]] = []
-
-    def add(row: dict[str, Any]) -> None:
-        rows.append(dict(base, **row))
-        _print(rows[-1])
-        write_rows(args.out, rows)
+    results = Results(args.out, _print, base)
+    add = results.add
 
     for env_id in [e for e in args.env_ids.split(",") if e]:
         for n in envs:
             if gpu:
-                add(mjx_row(env_id, n, steps(n), not args.no_reference))
+                add(mjx_row(env_id, n, steps(n), not args.no_reference, env_over))
             else:
-                add(measure(n, steps(n), 0, 0, False, args.rounds, env_id, env_over=STATE_ONLY, with_rollout=True,
-                            scale_ctrl=True, with_persistent=False))
+                add(measure(n, steps(n), 0, 0, False, args.rounds, env_id, env_over=_with(env_over, pixels=False),
+                            with_rollout=True, scale_ctrl=True, with_persistent=False))
     for n in pixel_envs:
-        add(pixel_row(n, pixel_steps, args.render_every, "jax" if gpu else "native", 2 if gpu else args.rounds))
-    print(f"wrote {args.out}")
+        add(pixel_row(n, pixel_steps, args.render_every, "jax" if gpu else "native", 2 if gpu else args.rounds,
+                      env_over=env_over))
+    results.close()
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Where a native env step's time goes beyond ``Batch.step`` (the bound on native/bare:
 benchmarks/notes/native_overhead.md).
 
-For each env count, three timings of ``jit(scan(vmap(env.step)))`` on CheetahRun (random actions):
+For each env count, three timings of ``jit(scan(vmap(env.step)))`` on ``--env-id`` (CheetahRun;
+random actions; ``--set env.KEY=VALUE`` overrides its config):
 
 * ``step_ms``: the whole native step, with ``host_ms`` (time inside ``Simulator.host_op``) and
   ``batch_step_ms`` (time inside ``mujoco.batch.Batch.step``) measured in the same calls;
@@ -13,12 +14,11 @@ For each env count, three timings of ``jit(scan(vmap(env.step)))`` on CheetahRun
 Usage::
 
     python -m benchmarks.native_overhead
+    python -m benchmarks.native_overhead --env-id FetchPush --set solver_iterations=10 --variant fetch_push
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
 import time
 from typing import Any
 
@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import batch as mj_batch
 
-from benchmarks.common import add_output_arguments, device_name, output_path, versions, write_rows
+from benchmarks.common import Results, add_env_set_argument, device_name, output_path, parse_env_sets, parser, versions
 import mjxrl
 from benchmarks.train_throughput import raw_step_runner
 from mjxrl import native
@@ -37,7 +37,8 @@ def _median_ms(run, steps: int, rounds: int) -> float:
     return float(np.median([run() for _ in range(rounds)]) / steps * 1e3)
 
 
-def step_split(num_envs: int, steps: int, rounds: int, threads: int) -> dict[str, float]:
+def step_split(num_envs: int, steps: int, rounds: int, threads: int, env_id: str = "CheetahRun",
+               env_over: dict[str, Any] | None = None) -> dict[str, float]:
     """Whole native step vs the time inside ``host_op`` and ``Batch.step`` (same calls)."""
     acc = {"host": 0.0, "batch": 0.0, "calls": 0}
     host_op, batch_step = native.Simulator.host_op, mj_batch.Batch.step
@@ -57,7 +58,7 @@ def step_split(num_envs: int, steps: int, rounds: int, threads: int) -> dict[str
 
     native.Simulator.host_op, mj_batch.Batch.step = timed_host, timed_step
     try:
-        run, _ = raw_step_runner(num_envs, steps, "native", threads)
+        run, _ = raw_step_runner(num_envs, steps, "native", threads, env_id=env_id, env_over=env_over)
         rows = []
         for _ in range(rounds):
             acc.update(host=0.0, batch=0.0, calls=0)
@@ -69,7 +70,8 @@ def step_split(num_envs: int, steps: int, rounds: int, threads: int) -> dict[str
     return {"step_ms": step, "host_ms": host, "batch_step_ms": batch, "host_python_ms": host - batch}
 
 
-def jax_side(num_envs: int, steps: int, rounds: int, threads: int) -> float:
+def jax_side(num_envs: int, steps: int, rounds: int, threads: int, env_id: str = "CheetahRun",
+             env_over: dict[str, Any] | None = None) -> float:
     """The native step with the host op answering from a cache: everything but the host work."""
     host_op, cache = native.Simulator.host_op, {}
 
@@ -81,7 +83,7 @@ def jax_side(num_envs: int, steps: int, rounds: int, threads: int) -> float:
 
     native.Simulator.host_op = cached
     try:
-        run, _ = raw_step_runner(num_envs, steps, "native", threads)
+        run, _ = raw_step_runner(num_envs, steps, "native", threads, env_id=env_id, env_over=env_over)
         return _median_ms(run, steps, rounds)
     finally:
         native.Simulator.host_op = host_op
@@ -110,32 +112,35 @@ def empty_callback(num_envs: int, steps: int, rounds: int, sim: native.Simulator
     return _median_ms(run, steps, rounds)
 
 
+def _print(r: dict[str, Any]) -> None:
+    print(f"{r['num_envs']:>6} {r['step_ms']:>8.3f} {r['batch_step_ms']:>10.3f} {r['host_python_ms']:>8.3f} "
+          f"{r['jax_side_ms']:>8.3f} {r['empty_callback_ms']:>8.3f}", flush=True)
+
+
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_output_arguments(p)
+    p = parser(__doc__)
     p.add_argument("--envs", default="256,1024,4096")
     p.add_argument("--steps", type=int, default=100, help="timed steps per round")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--threads", type=int, default=0, help="0: every available core")
+    p.add_argument("--env-id", default="CheetahRun")
+    add_env_set_argument(p)
     args = p.parse_args(argv)
     args.out = output_path(args, "native_overhead")
     threads = args.threads or native.default_threads()
-    sim = mjxrl.make("CheetahRun", impl="native", threads=threads).physics.sim
-    base: dict[str, Any] = {"device": device_name(), "versions": versions(), "env_id": "CheetahRun", "threads": threads,
-                            "command": " ".join(["python -m benchmarks.native_overhead"] + sys.argv[1:])}
+    env_over = parse_env_sets(args.set)
+    sim = mjxrl.make(args.env_id, impl="native", threads=threads, **env_over).physics.sim
+    base = {"device": device_name(), "versions": versions(), "env_id": args.env_id, "env_overrides": env_over,
+            "threads": threads}
+    results = Results(args.out, _print, base)
     print(f"device: {base['device']}")
     print(f"{'envs':>6} {'step ms':>8} {'Batch.step':>10} {'host py':>8} {'jax side':>8} {'empty cb':>8}")
-    rows = []
     for n in [int(x) for x in args.envs.split(",") if x]:
-        row = dict(base, num_envs=n, **step_split(n, args.steps, args.rounds, threads),
-                   jax_side_ms=jax_side(n, args.steps, args.rounds, threads),
-                   empty_callback_ms=empty_callback(n, args.steps, args.rounds, sim))
-        rows.append(row)
-        print(f"{n:>6} {row['step_ms']:>8.3f} {row['batch_step_ms']:>10.3f} {row['host_python_ms']:>8.3f} "
-              f"{row['jax_side_ms']:>8.3f} {row['empty_callback_ms']:>8.3f}", flush=True)
-        write_rows(args.out, rows)
-    print(f"wrote {args.out}")
+        results.add({"num_envs": n, **step_split(n, args.steps, args.rounds, threads, args.env_id, env_over),
+                     "jax_side_ms": jax_side(n, args.steps, args.rounds, threads, args.env_id, env_over),
+                     "empty_callback_ms": empty_callback(n, args.steps, args.rounds, sim)})
+    results.close()
 
 
 if __name__ == "__main__":

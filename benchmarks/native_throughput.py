@@ -22,18 +22,16 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import time
 from typing import Any
 
-import jax
 import mujoco
 import numpy as np
 from mujoco import batch as mj_batch
 
 import mjxrl
-from benchmarks.common import (add_env_set_argument, add_output_arguments, device_name, output_path, parse_env_sets,
-                               start_states, versions, write_rows)
+from benchmarks.common import (Results, add_env_set_argument, device_name, output_path, parse_env_sets, parser,
+                               start_states, versions)
 from benchmarks.train_throughput import raw_step_runner
 from mjxrl import native, physics
 
@@ -123,8 +121,11 @@ def measure(num_envs: int, steps: int, jax_steps: int, threads: int, with_jax: b
     """
     threads = threads or native.default_threads()
     ours, compile_s = raw_step_runner(num_envs, steps, "native", threads, env_id=env_id, env_over=env_over)
-    bare = lambda stage, persistent: bare_batch_runner(num_envs, steps, threads, int(stage), persistent, env_id=env_id,
-                                                    env_over=env_over, scale_ctrl=scale_ctrl)  # noqa: E731
+
+    def bare(stage, persistent):
+        return bare_batch_runner(num_envs, steps, threads, int(stage), persistent, env_id=env_id, env_over=env_over,
+                                 scale_ctrl=scale_ctrl)
+
     runners = {"native": (ours, steps), "bare": (bare(mujoco.mjtStage.mjSTAGE_NONE, False), steps)}
     if with_persistent:
         runners["bare_persistent"] = (bare(mujoco.mjtStage.mjSTAGE_NONE, True), steps)
@@ -187,8 +188,7 @@ def _print_row(r: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_output_arguments(p)
+    p = parser(__doc__)
     p.add_argument("--envs", default="256,1024,4096")
     p.add_argument("--env-ids", default="CheetahRun",
                    help="comma-separated env ids (e.g. FetchReach,FetchPush,FetchPickAndPlace,FetchSlide)")
@@ -200,19 +200,16 @@ def main(argv: list[str] | None = None) -> None:
     add_env_set_argument(p)
     args = p.parse_args(argv)
     args.out = output_path(args, "native_throughput")
-    base = {"device": device_name(), "versions": versions()}
-    print(f"device: {base['device']}")
+    env_over = parse_env_sets(args.set)
+    results = Results(args.out, _print_row, {"device": device_name(), "versions": versions()}, env_overrides=env_over)
+    print(f"device: {results.base['device']}")
     print(f"{'env':>18} {'envs':>6} {'thr':>4} {'native':>11} {'bare':>11} {'ratio':>7} {'pers/bare':>9} "
           f"{'vel/bare':>9} {'bare+vel':>11} {'ratio':>7} {'mjx-jax':>10} {'native/jax':>8}")
-    rows = []
     for env_id in [e for e in args.env_ids.split(",") if e]:
         for n in [int(x) for x in args.envs.split(",") if x]:
-            row = measure(n, args.steps, args.jax_steps, args.threads, not args.no_jax, args.rounds, env_id,
-                          env_over=parse_env_sets(args.set))
-            rows.append(dict(base, **row))
-            _print_row(rows[-1])
-            write_rows(args.out, rows)
-    print(f"wrote {args.out}")
+            results.add(measure(n, args.steps, args.jax_steps, args.threads, not args.no_jax, args.rounds, env_id,
+                                env_over=env_over))
+    results.close()
 
 
 if __name__ == "__main__":

@@ -27,7 +27,6 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 from typing import Any
@@ -36,8 +35,8 @@ import jax
 import mujoco
 import numpy as np
 
-from benchmarks.common import (add_output_arguments, device_name, output_path, source_commit, start_states, versions,
-                               write_rows)
+from benchmarks.common import (Results, add_env_set_argument, device_name, output_path, parse_env_sets, parser,
+                               source_commit, start_states, versions)
 from benchmarks.train_throughput import raw_step_runner
 from mjxrl import core, native, physics
 from mjxrl.render_reference import reference_frames
@@ -45,10 +44,11 @@ from mjxrl.render_reference import reference_frames
 CAMERAS = {"CheetahRunPixels": "side", "PegInsertion": "ee_cam"}
 
 
-def recorded_controls(env_id: str, num_envs: int, steps: int, seed: int = 0) -> dict[str, Any]:
+def recorded_controls(env_id: str, num_envs: int, steps: int, seed: int = 0,
+                      env_over: dict[str, Any] | None = None) -> dict[str, Any]:
     """Our physics side's start states (MuJoCo full physics state) and the controls it wrote
     at each agent step, with the physics steps per agent step and a few states' qpos."""
-    env = core.make(env_id, impl="native", pixels=False)
+    env = core.make(env_id, impl="native", **{**(env_over or {}), "pixels": False})
     state = start_states(env, num_envs, seed)
     step = jax.vmap(env.step)
 
@@ -95,19 +95,21 @@ def rollout_runner(rec: dict[str, Any], threads: int):
 
 
 def env_row(env_id: str, num_envs: int, steps: int, impl: str, rounds: int, threads: int = 0,
-            reference: bool = True) -> dict[str, Any]:
-    """The three sides of one env at ``num_envs`` (module docstring)."""
+            reference: bool = True, env_over: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The three sides of one env at ``num_envs`` (module docstring); ``env_over``: env config
+    overrides of every side (the reference records the controls of the overridden env)."""
     threads = threads or native.default_threads()
+    over = dict(env_over or {})
     sides = {
-        "pixels": raw_step_runner(num_envs, steps, impl, threads, env_id=env_id, env_over={"pixels": True}),
-        "physics": raw_step_runner(num_envs, steps, impl, threads, env_id=env_id, env_over={"pixels": False}),
+        "pixels": raw_step_runner(num_envs, steps, impl, threads, env_id=env_id, env_over={**over, "pixels": True}),
+        "physics": raw_step_runner(num_envs, steps, impl, threads, env_id=env_id, env_over={**over, "pixels": False}),
     }
     runners = {k: v[0] for k, v in sides.items()}
     row: dict[str, Any] = {"kind": "pixel_env", "env_id": env_id, "impl": impl, "num_envs": num_envs, "steps": steps,
                            "rounds": rounds, "threads": threads, "image": f"64x64x3 uint8, {CAMERAS[env_id]}",
                            "pixels_compile_s": sides["pixels"][1], "physics_compile_s": sides["physics"][1]}
     if reference:
-        rec = recorded_controls(env_id, num_envs, steps)
+        rec = recorded_controls(env_id, num_envs, steps, env_over=over)
         runners["bare_physics"] = rollout_runner(rec, threads)
         frames = reference_frames(rec["model"], CAMERAS[env_id], 64, 64, rec["qpos"])
         row["reference_frames_per_s"] = frames["rgb_frames_per_s"]
@@ -129,10 +131,11 @@ def env_row(env_id: str, num_envs: int, steps: int, impl: str, rounds: int, thre
     return row
 
 
-def random_returns(protocol: str, episodes: int = 16, seed: int = 0) -> dict[str, Any]:
+def random_returns(protocol: str, episodes: int = 16, seed: int = 0,
+                   env_over: dict[str, Any] | None = None) -> dict[str, Any]:
     """Undiscounted returns of uniform random actions over whole CheetahRunPixels episodes
     (``pixels=False``: the reward does not depend on the frames), the floor of each protocol."""
-    env = core.make("CheetahRunPixels", impl="native", pixels=False, protocol=protocol)
+    env = core.make("CheetahRunPixels", impl="native", **{**(env_over or {}), "pixels": False, "protocol": protocol})
 
     @jax.jit
     def run(key):
@@ -170,8 +173,7 @@ def _print(r: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON (rewritten after every row)."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_output_arguments(p)
+    p = parser(__doc__)
     p.add_argument("--env-ids", default=",".join(CAMERAS))
     p.add_argument("--impl", default="native", choices=("native", "jax"), help="physics of our sides")
     p.add_argument("--envs", default="8,32", help="env counts")
@@ -179,26 +181,25 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--rounds", type=int, default=3, help="alternating timing rounds")
     p.add_argument("--no-reference", action="store_true", help="skip bare MuJoCo (e.g. on a GPU machine without EGL)")
     p.add_argument("--no-returns", action="store_true", help="skip the random-action returns of both cheetah protocols")
+    add_env_set_argument(p)
     args = p.parse_args(argv)
     args.out = output_path(args, "pixel_env_throughput")
+    env_over = parse_env_sets(args.set)
     for env_id in args.env_ids.split(","):
         if env_id not in CAMERAS:
             raise SystemExit(f"unknown env {env_id!r}; valid: {', '.join(CAMERAS)}")
     base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(),
-            "commit": source_commit()}
+            "commit": source_commit(), "env_overrides": env_over}
     print(f"device: {base['device']}  cores: {os.cpu_count()}", flush=True)
-    rows: list[dict[str, Any]] = []
+    results = Results(args.out, _print, base)
     if "CheetahRunPixels" in args.env_ids.split(",") and not args.no_returns:
         for protocol in ("paper", "benchmark"):
-            rows.append(dict(base, **random_returns(protocol)))
-            _print(rows[-1])
+            results.add(random_returns(protocol, env_over=env_over))
     for env_id in args.env_ids.split(","):
         for n in [int(x) for x in args.envs.split(",") if x]:
-            rows.append(dict(base, **env_row(env_id, n, max(2, args.step_budget // n), args.impl, args.rounds,
-                                             reference=not args.no_reference)))
-            _print(rows[-1])
-            write_rows(args.out, rows)
-    print(f"wrote {args.out}")
+            results.add(env_row(env_id, n, max(2, args.step_budget // n), args.impl, args.rounds,
+                                reference=not args.no_reference, env_over=env_over))
+    results.close()
 
 
 if __name__ == "__main__":

@@ -11,15 +11,14 @@ scene and size in a subprocess, measured in the same run; ``agreement`` is the f
 of pixels whose geom id matches the reference's segmentation on 8 of the states.
 
     python -m benchmarks.render_throughput
+    python -m benchmarks.render_throughput --scenes cheetah --set eulerdamp=False  # the cheetah scene's env config
     (GPU: bash benchmarks/device.sh gpu-render)
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import subprocess
-import sys
 import time
 from typing import Any
 
@@ -28,17 +27,18 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from benchmarks.common import add_output_arguments, device_name, output_path, versions, write_rows
+from benchmarks.common import (add_env_set_argument, device_name, output_path, parse_env_sets, parser, versions,
+                               write_rows)
 from mjxrl import core, render
 from mjxrl.render_reference import reference_frames, tabletop_model
 
 SCENES = ("cheetah", "tabletop")
 
 
-def scene_model(name: str) -> tuple[mujoco.MjModel, str]:
-    """(model, camera) of a benchmark scene."""
+def scene_model(name: str, env_over: dict[str, Any] | None = None) -> tuple[mujoco.MjModel, str]:
+    """(model, camera) of a benchmark scene; ``env_over``: config overrides of the cheetah scene's env."""
     if name == "cheetah":
-        return core.make("CheetahRun", impl="auto").physics.mj_model, "side"
+        return core.make("CheetahRun", **{"impl": "auto", **(env_over or {})}).physics.mj_model, "side"
     if name == "tabletop":
         return tabletop_model(), "external_camera_0"
     raise ValueError(f"unknown scene {name!r}; valid: {', '.join(SCENES)}")
@@ -106,13 +106,14 @@ def save_grid(path: str, panels: list[tuple[np.ndarray, np.ndarray]]) -> None:
 
 
 def run(scenes: list[str], batches: list[int], size: int, mesh_configs: list[tuple[int, int]], out: str | None,
-        reference: bool, grid: str | None, chunk: int = 0) -> list[dict[str, Any]]:
+        reference: bool, grid: str | None, chunk: int = 0, env_over: dict[str, Any] | None = None
+        ) -> list[dict[str, Any]]:
     """Measure every (scene, mesh proxy config, batch) row; the reference once per scene."""
-    base = {"device": device_name(), "versions": versions(), "command": " ".join(sys.argv), "height": size,
-            "width": size}
+    base = {"device": device_name(), "versions": versions(), "height": size, "width": size,
+            "env_overrides": dict(env_over or {})}
     rows, panels = [], []
     for name in scenes:
-        m, camera = scene_model(name)
+        m, camera = scene_model(name, env_over)
         cam = render.camera_id(m, camera)
         qpos, poses = random_states(m, max(64, min(max(batches), 512)))
         poses = _camera_poses(poses, cam)
@@ -155,8 +156,7 @@ def run(scenes: list[str], batches: list[int], size: int, mesh_configs: list[tup
 def main(argv: list[str] | None = None) -> None:
     """CLI: see the module docstring."""
     on_cpu = jax.default_backend() == "cpu"
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    add_output_arguments(p)
+    p = parser(__doc__)
     p.add_argument("--scenes", default=",".join(SCENES))
     p.add_argument("--batch", default="1,16,64,256" if on_cpu else "256,1024,4096,16384")
     p.add_argument("--size", type=int, default=64, help="image height = width")
@@ -165,6 +165,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--chunk", type=int, default=0 if on_cpu else 4096, help="simulations per vmapped call (0: all)")
     p.add_argument("--no-reference", action="store_true", help="skip MuJoCo's renderer (no GL on this machine)")
     p.add_argument("--grid", default=None, help="PNG of ours beside MuJoCo's frames")
+    add_env_set_argument(p)
     args = a = p.parse_args(argv)
     args.out = output_path(args, "render_throughput")
     scenes = [s for s in a.scenes.split(",") if s]
@@ -172,7 +173,8 @@ def main(argv: list[str] | None = None) -> None:
         if s not in SCENES:
             p.error(f"unknown scene {s!r}; valid: {', '.join(SCENES)}")
     configs = [tuple(int(v) for v in c.split(":")) for c in a.mesh_configs.split(",")]
-    run(scenes, [int(b) for b in a.batch.split(",")], a.size, configs, a.out, not a.no_reference, a.grid, a.chunk)
+    run(scenes, [int(b) for b in a.batch.split(",")], a.size, configs, a.out, not a.no_reference, a.grid, a.chunk,
+        parse_env_sets(a.set))
 
 
 if __name__ == "__main__":

@@ -7,61 +7,81 @@ in the same process: ``ratio`` = per scan step / alone. On XLA:CPU the gradients
 times slower inside the scan, which is why ``train_autoencoder`` loops on the host.
 
     python -m benchmarks.scan_conv
+    python -m benchmarks.scan_conv --set batch=16 --set scan_length=5 --variant small
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
-import time
+import dataclasses
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-from benchmarks.common import add_output_arguments, device_name, output_path, source_commit, versions, write_rows
+from benchmarks.common import Results, device_name, median_time, output_path, parser, source_commit, versions
+from mjxrl import config as config_lib
 from mjxrl.algos.latent import models
 
 
-def _median(f, p, rounds: int) -> float:
-    jax.block_until_ready(f(p))  # compile
-    times = []
-    for _ in range(rounds):
-        t = time.perf_counter()
-        jax.block_until_ready(f(p))
-        times.append(time.perf_counter() - t)
-    return sorted(times)[len(times) // 2]
+@dataclasses.dataclass(frozen=True)
+class Shapes:
+    """What the timed convolutions see (``--set KEY=VALUE``): the latent autoencoder's sizes."""
+
+    batch: int = 64  # images per gradient
+    image_size: int = 64
+    latent_size: int = models.LATENT_SIZE
+    scan_length: int = 3
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` on sizes that cannot work."""
+        for name in ("batch", "image_size", "latent_size", "scan_length"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+def cases(shapes: Shapes) -> tuple[jax.Array, dict[str, tuple[Any, Any]]]:
+    """The scanned inputs ``[scan_length, batch, H, W, 3]`` and each case's (function, params)."""
+    key = jax.random.PRNGKey(0)
+    x = jax.random.uniform(key, (shapes.scan_length, shapes.batch, shapes.image_size, shapes.image_size, 3))
+    enc = models.Encoder(latent_size=shapes.latent_size)
+    dec = models.Decoder(image_size=shapes.image_size)
+    pe, pd = enc.init(key, x[0, :1]), dec.init(key, jnp.zeros((1, shapes.latent_size)))
+    z = jax.random.normal(jax.random.PRNGKey(1), (shapes.batch, shapes.latent_size))
+    return x, {"encoder gradient": (jax.grad(lambda q, xx: jnp.sum(enc.apply(q, xx))), pe),
+               "decoder gradient": (jax.grad(lambda q, xx: jnp.sum(dec.apply(q, z) * xx)), pd),
+               "encoder forward": (lambda q, xx: jnp.sum(enc.apply(q, xx)), pe)}
+
+
+def _print(r: dict[str, Any]) -> None:
+    print(f"{r['case']:>18}: alone {r['alone_ms']:8.1f} ms  per scan step {r['per_scan_step_ms']:8.1f} ms  "
+          f"({r['ratio']:.1f}x)", flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point: measure, print a table, write JSON."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_output_arguments(p)
+    p = parser(__doc__)
     p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help=f"a size of the timed case ({', '.join(config_lib.field_names(Shapes))}; repeatable)")
     args = p.parse_args(argv)
     args.out = output_path(args, "scan_conv")
-    jax.config.update("jax_default_matmul_precision", "float32")
-    x = jax.random.uniform(jax.random.PRNGKey(0), (3, 64, 64, 64, 3))
-    enc, dec = models.Encoder(), models.Decoder()
-    pe, pd = enc.init(jax.random.PRNGKey(0), x[0, :1]), dec.init(jax.random.PRNGKey(0), jnp.zeros((1, 20)))
-    z = jax.random.normal(jax.random.PRNGKey(1), (64, 20))
-    cases = {"encoder gradient": (jax.grad(lambda q, xx: jnp.sum(enc.apply(q, xx))), pe),
-             "decoder gradient": (jax.grad(lambda q, xx: jnp.sum(dec.apply(q, z) * xx)), pd),
-             "encoder forward": (lambda q, xx: jnp.sum(enc.apply(q, xx)), pe)}
-    command = " ".join(["python -m benchmarks.scan_conv"] + (sys.argv[1:] if argv is None else argv))
+    shapes = config_lib.replace(Shapes(), dict(kv.split("=", 1) for kv in args.set), what="scan_conv")
+    x, timed = cases(shapes)
     base = {"device": device_name(), "jax_backend": jax.default_backend(), "versions": versions(),
-            "commit": source_commit(), "command": command,
-            "batch": "64 images of 64x64x3", "scan_length": 3, "rounds": args.rounds}
-    rows = []
+            "commit": source_commit(), "batch": f"{shapes.batch} images of {shapes.image_size}x{shapes.image_size}x3",
+            "latent_size": shapes.latent_size, "scan_length": shapes.scan_length, "rounds": args.rounds}
+    results = Results(args.out, _print, base)
     print(f"device: {base['device']}")
-    for name, (g, params) in cases.items():
-        alone = jax.jit(lambda q, g=g: g(q, x[0]))
-        scanned = jax.jit(lambda q, g=g: jax.lax.scan(
-            lambda c, xx: (jax.tree.map(jnp.add, c, g(q, xx)), None), jax.tree.map(jnp.zeros_like, g(q, x[0])), x)[0])
-        a, b = _median(alone, params, args.rounds), _median(scanned, params, args.rounds) / x.shape[0]
-        rows.append({**base, "case": name, "alone_ms": 1e3 * a, "per_scan_step_ms": 1e3 * b, "ratio": b / a})
-        print(f"{name:>18}: alone {1e3 * a:8.1f} ms  per scan step {1e3 * b:8.1f} ms  ({b / a:.1f}x)", flush=True)
-        write_rows(args.out, rows)
-    print(f"wrote {args.out}")
+    with jax.default_matmul_precision("float32"):
+        for name, (g, params) in timed.items():
+            alone = jax.jit(lambda q, g=g: g(q, x[0]))
+            scanned = jax.jit(lambda q, g=g: jax.lax.scan(
+                lambda c, xx: (jax.tree.map(jnp.add, c, g(q, xx)), None), jax.tree.map(jnp.zeros_like, g(q, x[0])),
+                x)[0])
+            a = median_time(alone, params, repeats=args.rounds)
+            b = median_time(scanned, params, repeats=args.rounds) / x.shape[0]
+            results.add({"case": name, "alone_ms": 1e3 * a, "per_scan_step_ms": 1e3 * b, "ratio": b / a})
+    results.close()
 
 
 if __name__ == "__main__":

@@ -17,16 +17,13 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
-import sys
 import time
 from typing import Any
 
 import jax
 import numpy as np
 
-from benchmarks.common import (add_env_set_argument, add_output_arguments, device_name, output_path, parse_env_sets,
-                               versions, write_rows)
+from benchmarks.common import Results, add_env_set_argument, device_name, output_path, parse_env_sets, parser, versions
 import mjxrl
 
 
@@ -50,10 +47,15 @@ def _setting(text: str) -> tuple[int, int, str]:
     return it, ls, loop or "while"
 
 
+def _print(r: dict[str, Any]) -> None:
+    rates = "".join(f"{r[k]:>10,.0f}" if k in r else f"{'-':>10}" for k in ("native_steps_per_s", "mjx_steps_per_s"))
+    print(f"{r['iterations']:>4}/{r['ls_iterations']:<3}{':' + r['solver_loop']:<7} {r['median_dev']:>11.2e} "
+          f"{r['max_dev']:>9.2e} {str(r['finite']):>7} {rates}", flush=True)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Measure every setting, print a table, write JSON."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_output_arguments(p)
+    p = parser(__doc__)
     p.add_argument("--env-id", default="HandReach")
     p.add_argument("--settings", default="100/50,20/50,20/10,10/10,5/5,3/3,2/2",
                    help="iterations/ls_iterations[:solver_loop] (loop: MJX side only); the first is the reference")
@@ -64,10 +66,9 @@ def main(argv: list[str] | None = None) -> None:
     args = p.parse_args(argv)
     args.out = output_path(args, "solver_settings")
     pairs = [_setting(s) for s in args.settings.split(",")]
-    base = {"device": device_name(), "versions": versions(), "env_id": args.env_id,
-            "command": " ".join(["python -m benchmarks.solver_settings"] + sys.argv[1:])}
+    base = {"device": device_name(), "versions": versions(), "env_id": args.env_id, "env_overrides": {}}
     keys = jax.random.split(jax.random.PRNGKey(0), args.envs)
-    env_over = parse_env_sets(args.set)
+    env_over = base["env_overrides"] = parse_env_sets(args.set)
     native_here = jax.default_backend() == "cpu"
     size = mjxrl.make(args.env_id, impl="jax" if not native_here else "native", **env_over).action_size
     actions = jax.random.uniform(jax.random.PRNGKey(1), (args.steps, args.envs, size), minval=-1.0, maxval=1.0)
@@ -76,10 +77,10 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{args.env_id}: {args.envs} envs x {args.steps} random-action steps; reference {pairs[0][0]}/{pairs[0][1]} "
           f"(deviation from {base['deviation_from']})")
     print(f"{'setting':>14} {'median dev':>11} {'max dev':>9} {'finite':>7} {'native/s':>10} {'mjx/s':>9}")
-    rows: list[dict[str, Any]] = []
+    results = Results(args.out, _print, base)
     reference = None
     for it, ls, loop in pairs:
-        row = dict(base, iterations=it, ls_iterations=ls, solver_loop=loop)
+        row: dict[str, Any] = {"iterations": it, "ls_iterations": ls, "solver_loop": loop}
         solver = dict(solver_iterations=it, ls_iterations=ls)
         if native_here:
             native_env = mjxrl.make(args.env_id, impl="native", **env_over, **solver)
@@ -92,13 +93,8 @@ def main(argv: list[str] | None = None) -> None:
         dev = np.abs(qpos - reference).max(axis=-1)  # (T, K)
         row.update(median_dev=float(np.median(dev.max(axis=0))), max_dev=float(dev.max()),
                    finite=bool(np.isfinite(qpos).all()))
-        rows.append(row)
-        rates = "".join(f"{row[k]:>10,.0f}" if k in row else f"{'-':>10}"
-                        for k in ("native_steps_per_s", "mjx_steps_per_s"))
-        print(f"{it:>4}/{ls:<3}{':' + loop:<7} {row['median_dev']:>11.2e} {row['max_dev']:>9.2e} "
-              f"{str(row['finite']):>7} {rates}", flush=True)
-        write_rows(args.out, rows)
-    print(f"wrote {args.out}")
+        results.add(row)
+    results.close()
 
 
 if __name__ == "__main__":

@@ -171,7 +171,8 @@ def cheetah_run_pixels(config: CheetahPixelsConfig) -> core.Env:
     repeated = wrappers.ActionRepeat(base, config.action_repeat)
     if not config.pixels:
         return repeated
-    return wrappers.Pixels(repeated, config.camera, config.image_size, config.image_size, frame_stack=config.frame_stack)
+    return wrappers.Pixels(repeated, config.camera, config.image_size, config.image_size,
+                           frame_stack=config.frame_stack)
 
 
 core.register("CheetahRun", CheetahRun, CheetahConfig)

@@ -34,7 +34,8 @@ finger qpos (r, l), [object Euler xyz (``rotations.mat2euler``), object linear v
 relative to the grip's, object angular velocity,] grip linear velocity, finger qvel;
 every velocity multiplied by dt = 0.04. ``achieved_goal``: grip site (Reach) or object
 site. ``object`` (mjxrl's, object-centric: a GAIL discriminator's input): achieved -
-desired goal [, object - grip]. ``state``: ``observation`` and the goal. Goals: ``initial_gripper_xpos + U(-target_range, target_range)^3``; object tasks
+desired goal [, object - grip]. ``state``: ``observation`` and the goal. Goals:
+``initial_gripper_xpos + U(-target_range, target_range)^3``; object tasks
 add ``target_offset``, put z at the settled object height, and (PickAndPlace) lift it by
 ``U(0, 0.45)`` half the time. Object xy: ``initial_gripper_xy + U(-obj_range, obj_range)^2``
 resampled while within 0.1 m of the gripper. Reward sparse ``-(d > 0.05)`` or dense
@@ -187,11 +188,12 @@ class FetchTaskSpec:
 TASKS = {
     "FetchReach": FetchTaskSpec("reach.xml", (0.4049, 0.48, 0.0), None, True, 0.2, True, (0.0, 0.0, 0.0), 0.15, 0.15),
     "FetchPush": FetchTaskSpec(
-        "push.xml", (0.405, 0.48, 0.0), (1.25, 0.53, 0.4, 1.0, 0.0, 0.0, 0.0), True, 0.0, False, (0.0, 0.0, 0.0), 0.15, 0.15
+        "push.xml", (0.405, 0.48, 0.0), (1.25, 0.53, 0.4, 1.0, 0.0, 0.0, 0.0), True, 0.0, False, (0.0, 0.0, 0.0),
+        0.15, 0.15,
     ),
     "FetchPickAndPlace": FetchTaskSpec(
-        "pick_and_place.xml", (0.405, 0.48, 0.0), (1.25, 0.53, 0.4, 1.0, 0.0, 0.0, 0.0), False, 0.2, True, (0.0, 0.0, 0.0),
-        0.15, 0.15,
+        "pick_and_place.xml", (0.405, 0.48, 0.0), (1.25, 0.53, 0.4, 1.0, 0.0, 0.0, 0.0), False, 0.2, True,
+        (0.0, 0.0, 0.0), 0.15, 0.15,
     ),
     "FetchSlide": FetchTaskSpec(
         "slide.xml", (0.05, 0.48, 0.0), (1.7, 1.1, 0.41, 1.0, 0.0, 0.0, 0.0), True, -0.02, False, (0.4, 0.0, 0.0), 0.1,
@@ -214,7 +216,9 @@ def assets_dir() -> pathlib.Path:
     """Folder of the Fetch MJCF files in the installed gymnasium-robotics."""
     spec = importlib.util.find_spec("gymnasium_robotics")
     if spec is None or not spec.submodule_search_locations:
-        raise ImportError("gymnasium-robotics is not installed; `pip install gymnasium-robotics` (a core dependency of mjxrl)")
+        raise ImportError(
+            "gymnasium-robotics is not installed; `pip install gymnasium-robotics` (a core dependency of mjxrl)"
+        )
     return pathlib.Path(list(spec.submodule_search_locations)[0]) / "envs" / "assets" / "fetch"
 
 
@@ -268,7 +272,9 @@ def _collision_set(spec: mujoco.MjSpec, task: FetchTaskSpec, config: FetchConfig
     # face instead of mid-penetration as MuJoCo does, and with the fingers pressed onto the
     # table (the reference's start pose) that alone moved the grip apart between backends
     # within one step (plane-box contacts agree)
-    top = np.asarray(table.pos) if table.parent.name == "world" else np.asarray(table.parent.pos) + np.asarray(table.pos)
+    top = (
+        np.asarray(table.pos) if table.parent.name == "world" else np.asarray(table.parent.pos) + np.asarray(table.pos)
+    )
     plane = spec.worldbody.add_geom(
         name="table0_top", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[table.size[0], table.size[1], 1.0],
         pos=[top[0], top[1], top[2] + table.size[2]], rgba=[0, 0, 0, 0], friction=table.friction, condim=table.condim,
@@ -427,7 +433,9 @@ class FetchEnv(goal_lib.GoalEnv):
         obj = data.site_xpos[self._obj_site]
         rot = mat2euler(data.site_xmat[self._obj_site].reshape(3, 3))
         velp, velr = self._site_velocity(data, self._obj_site, self._obj_root)
-        return jnp.concatenate([grip, obj, obj - grip, fingers, rot, velp * dt - grip_velp, velr * dt, grip_velp, finger_vel])
+        return jnp.concatenate(
+            [grip, obj, obj - grip, fingers, rot, velp * dt - grip_velp, velr * dt, grip_velp, finger_vel]
+        )
 
     def extra_obs(self, data, achieved: jax.Array, goal: jax.Array) -> core.Obs:
         """``object``: object-centric features (a GAIL discriminator's input): the goal

@@ -78,7 +78,8 @@ class ReferenceFetch:
         for d, a in zip(self.data, np.clip(np.asarray(action, np.float64), -1.0, 1.0)):
             grip_ctrl = 0.0 if self.task.block_gripper else a[3]
             for i in range(m.nu):  # position actuators: targets relative to the joint's qpos
-                d.ctrl[i] = grip_ctrl if m.actuator_biastype[i] == 0 else d.qpos[m.jnt_qposadr[m.actuator_trnid[i, 0]]] + grip_ctrl
+                d.ctrl[i] = (grip_ctrl if m.actuator_biastype[i] == 0
+                             else d.qpos[m.jnt_qposadr[m.actuator_trnid[i, 0]]] + grip_ctrl)
             d.mocap_pos[0] = d.xpos[self._gripper_body] + fetch.MAX_POS_DELTA * a[:3]
             d.mocap_quat[0] = d.xquat[self._gripper_body] + np.asarray(fetch.ROT_INCREMENT)
             mujoco.mj_step(m, d, nstep=fetch.N_SUBSTEPS)

@@ -43,7 +43,8 @@ class GoalEnvConfig(core.EnvConfig):
         """Raise ``ValueError`` on a value that cannot work."""
         super().validate()
         if self.reward_type not in REWARD_TYPES:
-            raise ValueError(f"bad value {self.reward_type!r} for reward_type; valid: {', '.join(map(repr, REWARD_TYPES))}")
+            raise ValueError(f"bad value {self.reward_type!r} for reward_type; "
+                             f"valid: {', '.join(map(repr, REWARD_TYPES))}")
         if self.solver_iterations < 1 or self.ls_iterations < 1:
             raise ValueError("solver_iterations and ls_iterations must be >= 1")
 

@@ -258,12 +258,14 @@ def build_arm_scene(
             _add_collider(body, name, mujoco.mjtGeom.mjGEOM_CAPSULE, radius, "tip_on_table",
                           fromto=np.concatenate([start, end]))
         else:
-            _add_collider(body, name, mujoco.mjtGeom.mjGEOM_CAPSULE, radius, "robot", fromto=np.concatenate([start, end]))
+            _add_collider(body, name, mujoco.mjtGeom.mjGEOM_CAPSULE, radius, "robot",
+                          fromto=np.concatenate([start, end]))
     _add_actuators(spec)
     spec.body("b_base").pos = ARM_OFFSET
     world = spec.worldbody
-    table = world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1.0, 1.0, 0.1], rgba=[0.25, 0.3, 0.35, 1],
-                           friction=[TABLE_FRICTION, 0.005, 0.0001], solimp=[0.95, 0.99, 0.001, 0.5, 2.0], solref=[0.002, 1.0])
+    table = world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1.0, 1.0, 0.1],
+                           rgba=[0.25, 0.3, 0.35, 1], friction=[TABLE_FRICTION, 0.005, 0.0001],
+                           solimp=[0.95, 0.99, 0.001, 0.5, 2.0], solref=[0.002, 1.0])
     table.contype, table.conaffinity = _GROUPS["table"]
     table.material = ""
     world.add_light(name="top", pos=[0, 0, 1.5], dir=[0, 0, -1], diffuse=[0.7, 0.7, 0.7], specular=[0.3, 0.3, 0.3],
@@ -517,7 +519,8 @@ class JacoEnv(core.Env):
         q0[self._arm_qpos] = solve_start_pose(m)
         q0[self._finger_qpos] = self._finger_range[:, 0]
         self.start_qpos = jnp.asarray(q0, jnp.float32)
-        self.scene = render.make_scene(m, "front_close", config.image_size, config.image_size) if config.pixels else None
+        self.scene = (render.make_scene(m, "front_close", config.image_size, config.image_size)
+                      if config.pixels else None)
         if self.scene is not None:
             self._block_render = np.array([list(self.scene.geom_ids).index(g) for g in self._block_geoms])
 
@@ -593,7 +596,8 @@ class JacoEnv(core.Env):
         scale = lambda field, kk, r: jnp.asarray(field, jnp.float32).at[dofs].multiply(u(kk, (len(dofs),), r))  # noqa: E731
         return {
             "geom_size": jnp.asarray(m.geom_size, jnp.float32).at[geoms].set(jnp.repeat(half[:, None], 3, 1)),
-            "geom_friction": jnp.asarray(m.geom_friction, jnp.float32).at[geoms, 0].set(u(k[1], (n,), c.block_friction_range)),
+            "geom_friction": jnp.asarray(m.geom_friction, jnp.float32).at[geoms, 0].set(
+                u(k[1], (n,), c.block_friction_range)),
             "body_mass": jnp.asarray(m.body_mass, jnp.float32).at[bodies].set(mass),
             "body_inertia": jnp.asarray(m.body_inertia, jnp.float32).at[bodies].set(
                 jnp.repeat((2.0 / 3.0 * mass * half * half)[:, None], 3, 1)),

@@ -34,12 +34,19 @@ JACO_HELD = 0.03  # block centre this close to the pinch site with the fingers c
 JACO_SHUT = (0.55, 1.25)  # finger angles (rad, mean of 3) between which the fingers hold a block; above: empty
 JACO_FINGER_STILL = 0.3  # finger speeds (rad/s) below which closed fingers have stopped on the block
 JACO_LIFT = 0.15  # lift the block's centre this far above its resting height
-JACO_SIDE_TILT = 30.0  # Clear: the side grasp's hand points this many degrees below the horizontal (Clear success, 16 episodes: 30 -> 0.81, 35 -> 0.75; 8: 12 -> 0.38, 20 -> 0.25, 40 -> 0.62, 50 -> 0)
-JACO_SIDE_GRIP = (0.0, 0.015, 0.0175)  # Clear: seam -> pinch site in the hand frame (the closed fingertips' centre on the seam)
-JACO_SIDE_BACK = 0.01  # Clear: ... and this much shallower along the approach (16 episodes: 0.005 -> 0.75, 0.01 -> 0.81, 0.02 -> 0.25)
-JACO_SIDE_SQUEEZE = (0.02, 0.01, 0.01)  # Clear, pair held: finger commands (thumb, fingers; stalled torque 50x, N m): balanced
-JACO_SIDE_CENTRE = 0.05  # Clear, pair held: finger command per rad of a finger's angle from the mean (keeps the pair centred)
-JACO_SIDE_HELD = 0.06  # Clear: pinch site this close to the seam with the fingers closed (hand on its side): the pair held
+# Clear: the side grasp's hand points this many degrees below the horizontal (Clear success, 16 episodes: 30 -> 0.81,
+# 35 -> 0.75; 8: 12 -> 0.38, 20 -> 0.25, 40 -> 0.62, 50 -> 0)
+JACO_SIDE_TILT = 30.0
+# Clear: seam -> pinch site in the hand frame (the closed fingertips' centre on the seam)
+JACO_SIDE_GRIP = (0.0, 0.015, 0.0175)
+# Clear: ... and this much shallower along the approach (16 episodes: 0.005 -> 0.75, 0.01 -> 0.81, 0.02 -> 0.25)
+JACO_SIDE_BACK = 0.01
+# Clear, pair held: finger commands (thumb, fingers; stalled torque 50x, N m): balanced
+JACO_SIDE_SQUEEZE = (0.02, 0.01, 0.01)
+# Clear, pair held: finger command per rad of a finger's angle from the mean (keeps the pair centred)
+JACO_SIDE_CENTRE = 0.05
+# Clear: pinch site this close to the seam with the fingers closed (hand on its side): the pair held
+JACO_SIDE_HELD = 0.06
 JACO_SIDE_STANDOFF = 0.12  # Clear: distance in front of the grasp point from which the side grasp advances
 JACO_SIDE_LIFT = 0.1  # Clear: lift pink's centre this far above its resting height
 JACO_CARRY = 0.06  # carried block's lowest point this far above the other block's top while travelling
@@ -57,9 +64,10 @@ def _cube_up(quat: jax.Array) -> jax.Array:
     """The axis of a cube (unit quaternion) nearest to the vertical, pointing up."""
     w, x, y, z = quat
     third_row = jnp.array([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)])
+    # rows: columns of R
     cols = jnp.array([[1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)],
                       [2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z + w * x)],
-                      [2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)]])  # rows: columns of R
+                      [2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)]])
     i = jnp.argmax(jnp.abs(third_row))
     return cols[i] * jnp.sign(third_row[i])
 

@@ -115,7 +115,8 @@ class PegInsertionConfig(core.EnvConfig):
         if len(self.start_noise) != 6 or min(self.start_noise) < 0:
             raise ValueError(f"start_noise needs 6 sigmas >= 0 (one per arm joint), got {self.start_noise}")
         if not all(lo < hi for lo, hi in zip(self.workspace_low, self.workspace_high)):
-            raise ValueError(f"workspace_low must be below workspace_high, got {self.workspace_low}, {self.workspace_high}")
+            raise ValueError(f"workspace_low must be below workspace_high, got {self.workspace_low}, "
+                             f"{self.workspace_high}")
         if not 0 < self.success_depth <= 1:
             raise ValueError(f"success_depth must be in (0, 1], got {self.success_depth}")
 

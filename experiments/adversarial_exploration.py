@@ -169,7 +169,8 @@ def _write(exp: str, task: str, payload: dict[str, Any], out: pathlib.Path) -> p
 def _table(task: str, runs: dict[str, Any]) -> None:
     print(f"\n{task}: final success (mean +- 95% CI over seeds)")
     for name, r in sorted(runs.items(), key=lambda kv: -kv[1]["final_mean"]):
-        print(f"  {name:>14} {r['final_mean']:.3f} +- {r['final_ci95']:.3f}  at {r['samples'][-1]:,} samples ({r['seconds']:.0f} s)")
+        print(f"  {name:>14} {r['final_mean']:.3f} +- {r['final_ci95']:.3f}  at {r['samples'][-1]:,} samples "
+              f"({r['seconds']:.0f} s)")
 
 
 def variants_for(exp: str, cfg: ae.ExplorationConfig, methods: list[str]) -> dict[str, ae.ExplorationConfig]:

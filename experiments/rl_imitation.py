@@ -225,7 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     out = pathlib.Path(args.out)
     only = [v for v in args.variants.split(",") if v]
     for task in tasks:
-        run_variants(args.experiment, task, budget, out, pathlib.Path(args.runs) if args.runs else out / args.experiment / "runs",
+        run_variants(args.experiment, task, budget, out,
+                     pathlib.Path(args.runs) if args.runs else out / args.experiment / "runs",
                      args.quick, args.resume, args.devices, only)
     return 0
 

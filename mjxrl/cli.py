@@ -179,9 +179,10 @@ def _cmd_eval(args) -> int:
     tc = setup.config.train
     if args.episodes != tc.eval_envs:
         setup = loops.build(dataclasses.replace(setup.config, train=dataclasses.replace(tc, eval_envs=args.episodes)))
-    scores = jax.device_get(jax.jit(lambda l, k: loops.evaluate(setup, l, k))(state.learner, jax.random.PRNGKey(args.seed))
+    scores = jax.device_get(jax.jit(lambda learner, k: loops.evaluate(setup, learner, k))(
+                                state.learner, jax.random.PRNGKey(args.seed))
                             if tc.num_seeds == 1 else
-                            jax.jit(jax.vmap(lambda l, k: loops.evaluate(setup, l, k), in_axes=(0, None)))(
+                            jax.jit(jax.vmap(lambda learner, k: loops.evaluate(setup, learner, k), in_axes=(0, None)))(
                                 state.learner, jax.random.PRNGKey(args.seed)))
     for s in range(tc.num_seeds):
         parts = []
@@ -202,21 +203,24 @@ def _demos_parser(sub) -> None:
         "(every episode with --keep-failures); each stores its start state, observations, actions, rewards and "
         "success. Envs whose paper records a noisy expert's mix (PegInsertion) default to it.",
     )
-    c.add_argument("env_id", help="env with a scripted expert (FetchReach, FetchPush, FetchPickAndPlace, FetchSlide, HandReach, "
-                   "JacoLift, JacoStack, JacoClear, PegInsertion)")
+    c.add_argument("env_id", help="env with a scripted expert (FetchReach, FetchPush, FetchPickAndPlace, FetchSlide, "
+                   "HandReach, JacoLift, JacoStack, JacoClear, PegInsertion)")
     c.add_argument("--episodes", type=int, default=None,
                    help="episodes to keep (default: the env's paper preset, e.g. PegInsertion 50; else 1000)")
     c.add_argument("--expert-noise", type=float, default=None,
-                   help="Gaussian action noise std added to the expert (default: the preset's, e.g. PegInsertion 0.4; else 0)")
+                   help="Gaussian action noise std added to the expert (default: the preset's, e.g. PegInsertion 0.4; "
+                   "else 0)")
     c.add_argument("--keep-failures", action=argparse.BooleanOptionalAction, default=None,
                    help="keep unsuccessful episodes too (default: the preset's, e.g. on for PegInsertion; else off)")
-    c.add_argument("--filter-trivial", action="store_true", help="drop episodes whose goal starts near the achieved goal (paper's filter; Fetch only)")
+    c.add_argument("--filter-trivial", action="store_true",
+                   help="drop episodes whose goal starts near the achieved goal (paper's filter; Fetch only)")
     c.add_argument("--out", default=None, help="output .npz (default: demos/ENV_ID.npz)")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--batch", type=int, default=1000, help="episodes run in parallel per round")
     c.add_argument("--impl", default="auto", choices=("auto", "jax", "native", "warp"), help="physics backend")
     c.add_argument("--threads", type=int, default=0, help="native physics threads (0: every available core)")
-    c.add_argument("--pixels", action="store_true", help="keep pixel observations (envs that render, e.g. Jaco; off: state only)")
+    c.add_argument("--pixels", action="store_true",
+                   help="keep pixel observations (envs that render, e.g. Jaco; off: state only)")
 
 
 def _cmd_demos(args) -> int:
@@ -238,8 +242,9 @@ def _cmd_demos(args) -> int:
     data, counts = demos.collect(env, episodes, filter_trivial=args.filter_trivial, seed=args.seed,
                                  batch=args.batch, expert_noise=noise, keep_failures=keep_failures)
     demos.save(data, out)
-    print(f"kept {counts['kept']:,}/{counts['total']:,} episodes ({int(data.success.sum()):,} successful; expert success "
-          f"{counts['success_rate']:.3f}, trivial dropped {counts['trivial']:,}) in {time.perf_counter() - t:.0f} s -> {out}")
+    print(f"kept {counts['kept']:,}/{counts['total']:,} episodes ({int(data.success.sum()):,} successful; "
+          f"expert success {counts['success_rate']:.3f}, trivial dropped {counts['trivial']:,}) "
+          f"in {time.perf_counter() - t:.0f} s -> {out}")
     return 0
 
 

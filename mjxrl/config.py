@@ -52,7 +52,8 @@ def _coerce(value: Any, annotation: Any, name: str) -> Any:
                 value = json.loads(value if value.startswith("[") else f"[{value}]")
             except json.JSONDecodeError:
                 if not (args and args[0] is str and not value.startswith("[")):
-                    raise ValueError(f"bad value {value!r} for {name}: expected a list like 64,64 or [64, 64]") from None
+                    raise ValueError(f"bad value {value!r} for {name}: "
+                                     "expected a list like 64,64 or [64, 64]") from None
                 value = [v.strip() for v in value.split(",") if v.strip()]  # names: state,object
         if not isinstance(value, (list, tuple)):
             raise ValueError(f"bad value {value!r} for {name}: expected a list like 64,64 or [64, 64]")

@@ -75,8 +75,8 @@ class Demos:
     def select(self, idx: np.ndarray) -> "Demos":
         """The episodes at ``idx``."""
         pick = lambda d: {k: v[idx] for k, v in d.items()}  # noqa: E731
-        return Demos(self.env_id, pick(self.start), pick(self.obs), self.actions[idx], self.rewards[idx], self.success[idx],
-                     pick(self.metrics), pick(self.physics))
+        return Demos(self.env_id, pick(self.start), pick(self.obs), self.actions[idx], self.rewards[idx],
+                     self.success[idx], pick(self.metrics), pick(self.physics))
 
     def episode_start(self, i: int, env: core.Env | None = None):
         """Episode ``i``'s start, for ``env.reset_to``: rebuilt in the structure of
@@ -93,7 +93,8 @@ class Demos:
         paths, treedef = jax.tree_util.tree_flatten_with_path(template)
         names = [_path_name(p) for p, _ in paths]
         if set(names) != set(self.start):
-            raise ValueError(f"the demos' start has fields {sorted(self.start)}, {self.env_id}'s env expects {sorted(names)} "
+            raise ValueError(f"the demos' start has fields {sorted(self.start)}, "
+                             f"{self.env_id}'s env expects {sorted(names)} "
                              f"(another config, e.g. randomise?); collect the demos again with this env's config")
         return treedef.unflatten([jnp.asarray(self.start[n]) for n in names])
 
@@ -211,7 +212,8 @@ def collect(
         n_success += int(success.sum())
         n_trivial += int(is_trivial.sum())
         kept += int(keep.sum())
-        parts.append(Demos(env_id, flatten_start(start.task.start), obs, acts, rews, success, metrics, phys).select(keep))
+        parts.append(Demos(env_id, flatten_start(start.task.start), obs, acts, rews, success, metrics,
+                           phys).select(keep))
         status = f"{total:,} episodes run, {kept:,} kept, expert success {n_success / total:.3f}"
         bar.update(min(kept, episodes), f"  {status} ({time.perf_counter() - t0:.0f} s)", status)
     bar.close()
@@ -320,7 +322,8 @@ def load(path: str | pathlib.Path, env: core.Env | None = None, *, env_id: str |
             raise _unreadable(path, f"no {name!r} array in its header")
     for name, shape in header["shapes"].items():
         if name not in arrays or list(arrays[name].shape[1:]) != shape or len(arrays[name]) != header["episodes"]:
-            raise ValueError(f"{path}: array {name!r} is missing or has the wrong shape (header says (N={header['episodes']}, {shape}))")
+            raise ValueError(f"{path}: array {name!r} is missing or has the wrong shape "
+                             f"(header says (N={header['episodes']}, {shape}))")
     demos = Demos(
         header["env_id"],
         {k[6:]: v for k, v in arrays.items() if k.startswith("start/")},
@@ -341,7 +344,8 @@ def _check_env(path, demos: Demos, env: core.Env) -> None:
     for k, shape in expected.items():
         got = demos.obs.get(k)
         if got is None or tuple(got.shape[2:]) != shape:
-            raise ValueError(f"{path}: observation {k!r} has shape {None if got is None else got.shape[2:]}, env expects {shape}")
+            raise ValueError(f"{path}: observation {k!r} has shape {None if got is None else got.shape[2:]}, "
+                             f"env expects {shape}")
     if demos.actions.shape[-1] != env.action_size:
         raise ValueError(f"{path}: actions have size {demos.actions.shape[-1]}, env expects {env.action_size}")
 

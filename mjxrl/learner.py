@@ -63,7 +63,8 @@ def reset_carry(learner: Learner, carry: Any, reset: jax.Array) -> Any:
     if carry is None:
         return None
     fresh = learner.initial_carry(reset.shape)
-    return jax.tree.map(lambda c, z: jnp.where(reset.reshape(reset.shape + (1,) * (c.ndim - reset.ndim)), z, c), carry, fresh)
+    return jax.tree.map(lambda c, z: jnp.where(reset.reshape(reset.shape + (1,) * (c.ndim - reset.ndim)), z, c),
+                        carry, fresh)
 
 
 @struct.dataclass

@@ -130,10 +130,12 @@ def plot_curve(csv_path: pathlib.Path, png_path: pathlib.Path, title: str = "") 
     eval_key = next((k for k in (rows[0] if rows else {}) if k.startswith("eval_") and not k.endswith("_std")), None)
     for seed in sorted({r["seed"] for r in rows}):
         mine = [r for r in rows if r["seed"] == seed]
-        pts = [(float(r["env_steps"]), float(r["episode_return"])) for r in mine if r.get("episode_return") not in (None, "", "nan")]
+        pts = [(float(r["env_steps"]), float(r["episode_return"])) for r in mine
+               if r.get("episode_return") not in (None, "", "nan")]
         if pts:
             ax.plot(*zip(*pts), label=f"seed {seed}")
-        ev = [(float(r["env_steps"]), float(r[eval_key])) for r in mine if eval_key and r.get(eval_key) not in (None, "", "nan")]
+        ev = [(float(r["env_steps"]), float(r[eval_key])) for r in mine
+              if eval_key and r.get(eval_key) not in (None, "", "nan")]
         if ev:
             ax.plot(*zip(*ev), "o--", label=f"{eval_key} seed {seed}")
     ax.set_xlabel("env steps")

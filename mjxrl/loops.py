@@ -291,7 +291,8 @@ def _train(setup: Setup, out: pathlib.Path | None, resume: bool, verbose: bool,
     if verbose:
         planned = setup.total_iterations * setup.steps_per_iteration
         if planned != tc.total_steps:
-            print(f"mjxrl: total_steps {tc.total_steps:,} rounded up to whole iterations: {planned:,} env steps per seed",
+            print(f"mjxrl: total_steps {tc.total_steps:,} rounded up to whole iterations: "
+                  f"{planned:,} env steps per seed",
                   file=sys.stderr, flush=True)
         print(
             f"mjxrl: {tc.env_id} | {tc.num_seeds} seed(s) x {tc.num_envs} envs | {setup.steps_per_iteration:,} "
@@ -327,7 +328,8 @@ def _train(setup: Setup, out: pathlib.Path | None, resume: bool, verbose: bool,
                 t_loop = time.time()
                 steady_from = iteration
             for s, row in enumerate(rows):
-                row.update(seed=tc.seed + s, iteration=iteration, env_steps=env_steps, wall_s=time.time() - t_start, steps_per_s=sps)
+                row.update(seed=tc.seed + s, iteration=iteration, env_steps=env_steps, wall_s=time.time() - t_start,
+                           steps_per_s=sps)
             if tc.eval_every_chunks and chunks_done % tc.eval_every_chunks == 0 and setup.program.evaluate is not None:
                 _attach_eval(setup, state, rows)
             history.extend(rows)

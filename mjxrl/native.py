@@ -163,14 +163,16 @@ class Simulator:
 
     def result_shapes(self) -> tuple[jax.ShapeDtypeStruct, jax.ShapeDtypeStruct]:
         """Per-simulation shapes of a callback's outputs: state bits, packed float32 fields."""
-        return (jax.ShapeDtypeStruct((2 * self.nstate,), jnp.uint32), jax.ShapeDtypeStruct((self.packed_size,), jnp.float32))
+        return (jax.ShapeDtypeStruct((2 * self.nstate,), jnp.uint32),
+                jax.ShapeDtypeStruct((self.packed_size,), jnp.float32))
 
     def unpack(self, state: jax.Array, packed: jax.Array) -> NativeData:
         """Split the packed float32 output into named fields (in JAX, per simulation)."""
         fields = {f: packed[o : o + n].reshape(self.shapes[f]) for f, (o, n) in self.layout.items()}
         return NativeData(state=state, fields=fields)
 
-    def run(self, kind: str, state: jax.Array, writes: Mapping[str, jax.Array], params: Mapping[str, jax.Array]) -> NativeData:
+    def run(self, kind: str, state: jax.Array, writes: Mapping[str, jax.Array],
+            params: Mapping[str, jax.Array]) -> NativeData:
         """One batched op: load rows, write state fields, ``step`` or ``forward``."""
         for name in writes:
             if name not in STATE_FIELDS:

@@ -131,8 +131,8 @@ def _warn_cpu_fusion_emitters() -> None:
     _WARNED_CPU_FLAGS = True
     warnings.warn(f"MJX-JAX on XLA:CPU with its fusion emitters on: some models run orders of magnitude slower "
                   f"(deep kinematic chains such as the Jaco arm's). Start the process with "
-                  f"XLA_FLAGS={CPU_XLA_FLAG} (the mjxrl command does with --impl jax), or call mjxrl.physics.use_cpu_xla_flags() "
-                  "before JAX runs anything", RuntimeWarning, stacklevel=3)
+                  f"XLA_FLAGS={CPU_XLA_FLAG} (the mjxrl command does with --impl jax), or call "
+                  "mjxrl.physics.use_cpu_xla_flags() before JAX runs anything", RuntimeWarning, stacklevel=3)
 
 
 def check_solver_loop(loop: str) -> None:
@@ -169,9 +169,11 @@ def load(
     impl = resolve_impl(impl)
     supported = (mujoco.mjtIntegrator.mjINT_EULER, mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
     if mj_model.opt.integrator not in supported:
-        raise ValueError(f"integrator {mujoco.mjtIntegrator(mj_model.opt.integrator).name} is not supported; use Euler or implicitfast")
+        raise ValueError(f"integrator {mujoco.mjtIntegrator(mj_model.opt.integrator).name} is not supported; "
+                         "use Euler or implicitfast")
     if impl == "native":
-        sim = native.Simulator(mj_model, n_substeps, threads, native.DEFAULT_DERIVED if fields is None else tuple(fields))
+        sim = native.Simulator(mj_model, n_substeps, threads,
+                               native.DEFAULT_DERIVED if fields is None else tuple(fields))
         return Physics(mj_model=mj_model, model=None, n_substeps=n_substeps, impl=impl, sim=sim)
     if impl == "jax":
         _warn_cpu_fusion_emitters()
@@ -279,7 +281,8 @@ def solve(m, data: mjx.Data, loop: str = "scan") -> mjx.Data:
 
     ctx = mjx_solver.Context.create(m, data)
     ctx, _ = jax.lax.scan(iteration, ctx, None, length=int(m.opt.iterations), unroll=loop == "unrolled")
-    return data.tree_replace({"qfrc_constraint": ctx.qfrc_constraint, "qacc": ctx.qacc, "_impl.efc_force": ctx.efc_force})
+    return data.tree_replace({"qfrc_constraint": ctx.qfrc_constraint, "qacc": ctx.qacc,
+                              "_impl.efc_force": ctx.efc_force})
 
 
 def _mjx_solver_stages():
@@ -303,7 +306,8 @@ def _mjx_inputs(data, fields: Mapping[str, jax.Array]):
 
 
 @float32_matmuls
-def reset_data(phys: Physics, qpos: jax.Array, qvel: jax.Array | None = None, params: Params = None, **state: jax.Array):
+def reset_data(phys: Physics, qpos: jax.Array, qvel: jax.Array | None = None, params: Params = None,
+               **state: jax.Array):
     """Fresh data (MuJoCo's defaults) at (qpos, qvel) with every derived field computed.
 
     ``state`` sets other state fields of the fresh data (``time``, ``act``, ``mocap_pos``, ...).
@@ -368,7 +372,8 @@ def step(
     inputs = {"ctrl": ctrl, **inputs}
     unknown = [k for k in inputs if k not in ("ctrl", "mocap_pos", "mocap_quat", "qfrc_applied", "xfrc_applied")]
     if unknown:
-        raise ValueError(f"unknown step inputs {unknown}; valid: ctrl, mocap_pos, mocap_quat, qfrc_applied, xfrc_applied")
+        raise ValueError(f"unknown step inputs {unknown}; "
+                         "valid: ctrl, mocap_pos, mocap_quat, qfrc_applied, xfrc_applied")
     pin = (lambda q: q) if pin_qpos is None else (lambda q: q.at[pin_qpos[0]].set(pin_qpos[1]))
     if phys.impl == "native":
         data = phys.sim.run("step", data.state, inputs, params or {})
@@ -412,7 +417,8 @@ def mj_state(phys: Physics, data) -> np.ndarray:
         bits = np.ascontiguousarray(np.asarray(data.state))
         return phys.sim.full_rows(bits.view(np.float64))
     lead = tuple(np.shape(data.qpos)[:-1])
-    host = {f: np.asarray(getattr(data, f)) for f in ("time", "qpos", "qvel", "act", "ctrl", "qacc_warmstart", "mocap_pos", "mocap_quat")}
+    host = {f: np.asarray(getattr(data, f))
+            for f in ("time", "qpos", "qvel", "act", "ctrl", "qacc_warmstart", "mocap_pos", "mocap_quat")}
     size = mujoco.mj_stateSize(phys.mj_model, mujoco.mjtState.mjSTATE_INTEGRATION)
     rows = np.empty(lead + (size,))
     d = mujoco.MjData(phys.mj_model)

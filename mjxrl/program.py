@@ -119,7 +119,8 @@ def transitions(batch: rollout.Transition) -> dict[str, Any]:
     observation is its next one: truncated steps bootstrap from it)."""
     flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
     return {"obs": jax.tree.map(flat, batch.obs), "action": flat(batch.action), "reward": flat(batch.reward),
-            "discount": flat(1.0 - batch.terminated.astype(jnp.float32)), "next_obs": jax.tree.map(flat, batch.final_obs)}
+            "discount": flat(1.0 - batch.terminated.astype(jnp.float32)),
+            "next_obs": jax.tree.map(flat, batch.final_obs)}
 
 
 def _warmup_actor(learner: learner_lib.Learner) -> learner_lib.Learner:

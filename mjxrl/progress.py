@@ -2,9 +2,10 @@
 
 On a terminal a ``tqdm`` bar shows the count and the time spent, with the job's own status
 after it (its rate and time left, which the job computes from its steady state: a first
-chunk that compiles would make tqdm's own estimate wrong for a long while; return, ...). When the stream is not a terminal (CI logs,
-``nohup``, a pipe) every update is one complete line instead, so logs stay readable and
-greppable. ``MJXRL_PROGRESS=bar|lines|auto`` overrides the choice (default ``auto``).
+chunk that compiles would make tqdm's own estimate wrong for a long while; return, ...).
+When the stream is not a terminal (CI logs, ``nohup``, a pipe) every update is one complete
+line instead, so logs stay readable and greppable. ``MJXRL_PROGRESS=bar|lines|auto``
+overrides the choice (default ``auto``).
 """
 
 from __future__ import annotations

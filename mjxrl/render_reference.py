@@ -1,10 +1,10 @@
 """MuJoCo's own OpenGL renderer (``mujoco.Renderer``) as the reference for :mod:`mjxrl.render`.
 
-Used by the correctness tests and ``benchmarks.render_throughput``. Runs in a subprocess because MuJoCo picks its GL backend (``MUJOCO_GL``) when it is
-first imported, and the test process imports it without one. The client writes the
-model to an ``.mjb`` and the states to an ``.npz``; the server renders RGB, depth and
-segmentation from the named camera with sites hidden (the ray caster renders geoms
-only) and writes them back.
+Used by the correctness tests and ``benchmarks.render_throughput``. Runs in a subprocess
+because MuJoCo picks its GL backend (``MUJOCO_GL``) when it is first imported, and the
+test process imports it without one. The client writes the model to an ``.mjb`` and the
+states to an ``.npz``; the server renders RGB, depth and segmentation from the named
+camera with sites hidden (the ray caster renders geoms only) and writes them back.
 
     python -m mjxrl.render_reference IN.npz OUT.npz
 """
@@ -26,7 +26,8 @@ if TYPE_CHECKING:
 
 def reference_frames(mj_model, camera: str, height: int, width: int, qpos: np.ndarray,
                      mocap_pos: np.ndarray | None = None, mocap_quat: np.ndarray | None = None,
-                     hidden_geoms: tuple[int, ...] = (), gl: str = "egl", timeout: float = 300) -> dict[str, np.ndarray]:
+                     hidden_geoms: tuple[int, ...] = (), gl: str = "egl",
+                     timeout: float = 300) -> dict[str, np.ndarray]:
     """rgb [N, H, W, 3], depth [N, H, W], segmentation [N, H, W] (geom id, -1 elsewhere) of N states,
     and ``rgb_frames_per_s``: the RGB render-and-read-back rate of the one GL context.
 
@@ -131,7 +132,8 @@ def tabletop_model() -> "mujoco.MjModel":
         (G.mjGEOM_CAPSULE, [0.015, 0.05, 0], [0.12, 0.05], [0.9, 0.5, 0.1, 1], 0.0),
     ]
     for i, (gtype, size, xy, rgba, yaw) in enumerate(items):
-        half_height = {G.mjGEOM_SPHERE: size[0], G.mjGEOM_CYLINDER: size[1], G.mjGEOM_CAPSULE: size[0]}.get(gtype, size[2])
+        half_height = {G.mjGEOM_SPHERE: size[0], G.mjGEOM_CYLINDER: size[1],
+                       G.mjGEOM_CAPSULE: size[0]}.get(gtype, size[2])
         quat = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
         if gtype == G.mjGEOM_CAPSULE:  # lying on its side
             quat = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]

@@ -166,7 +166,8 @@ def evaluate_episodes(env: core.Env, learner: learner_lib.Learner, learner_state
                                           state, carry, length=env.episode_length)
     # each env's first episode only: steps up to and including its first end, summed in step order
     finished_before = jnp.cumsum(done, axis=0) - done > 0
-    total, _ = jax.lax.scan(lambda acc, r: (acc + r, None), jnp.zeros(num_envs), jnp.where(finished_before, 0.0, reward))
+    total, _ = jax.lax.scan(lambda acc, r: (acc + r, None), jnp.zeros(num_envs),
+                            jnp.where(finished_before, 0.0, reward))
     out = {"return": total}
     first_end = jnp.argmax(done, axis=0)  # every episode ends within episode_length steps
     for name, values in final.items():

@@ -302,5 +302,6 @@ def make_scene(
         light_diffuse=np.asarray([m.light_diffuse[i] for i in active], np.float32).reshape(-1, 3),
         light_shadow=np.asarray([bool(m.light_castshadow[i]) for i in active], bool),
         ambient=ambient, headlight_diffuse=np.asarray(hl.diffuse, np.float32) * bool(hl.active),
-        background=_background(m) if background is None else np.asarray(background, np.float32), far=float(m.vis.map.zfar * m.stat.extent), shadows=shadows,
+        background=_background(m) if background is None else np.asarray(background, np.float32),
+        far=float(m.vis.map.zfar * m.stat.extent), shadows=shadows,
     )

@@ -623,7 +623,8 @@ class DemoCurriculum(Wrapper):
         if not 0.0 <= eps <= 1.0:
             raise ValueError(f"the curriculum's eps (probability of the env's own reset) must be in [0, 1], got {eps}")
         if not hasattr(env, "reset_to"):
-            raise ValueError(f"{type(env).__name__} has no reset_to: it cannot start episodes from demonstration states")
+            raise ValueError(f"{type(env).__name__} has no reset_to: "
+                             "it cannot start episodes from demonstration states")
         for field in ("qpos", "qvel"):
             if not hasattr(starts, field):
                 raise ValueError(f"the env's episode starts ({type(starts).__name__}) have no {field!r} field to set")

@@ -9,7 +9,8 @@ os.environ.setdefault("MUJOCO_GL", "disable")
 
 import jax  # noqa: E402
 
-_CACHE = pathlib.Path(os.environ.get("MJXRL_TEST_CACHE", pathlib.Path(__file__).parent.parent / ".pytest_cache" / "xla"))
+_CACHE = pathlib.Path(os.environ.get("MJXRL_TEST_CACHE",
+                                     pathlib.Path(__file__).parent.parent / ".pytest_cache" / "xla"))
 _CACHE.mkdir(parents=True, exist_ok=True)
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

@@ -147,8 +147,8 @@ def oracle_python() -> str:
     with np.load(io.BytesIO(check.stdout[8 : 8 + n])) as z:
         versions = {k: str(z[k]) for k in z.files}
     if versions["gymnasium_robotics"] != "1.4.2":
-        pytest.fail(f"oracle at {python} has gymnasium-robotics {versions['gymnasium_robotics']}, need 1.4.2 (Fetch v4 and "
-                    "HandReach v3 as envs/ were written against)", pytrace=False)
+        pytest.fail(f"oracle at {python} has gymnasium-robotics {versions['gymnasium_robotics']}, need 1.4.2 "
+                    "(Fetch v4 and HandReach v3 as envs/ were written against)", pytrace=False)
     return python
 
 

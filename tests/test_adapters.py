@@ -112,13 +112,15 @@ def test_mjxrl_ppo_trains_a_brax_env():
     import brax.envs
 
     mjxrl_brax.register("BraxInvertedPendulumTest",
-                        lambda: brax.envs.get_environment("inverted_pendulum", backend="generalized"), episode_length=200)
+                        lambda: brax.envs.get_environment("inverted_pendulum", backend="generalized"),
+                        episode_length=200)
     try:
         env = mjxrl.make("BraxInvertedPendulumTest")
         assert env.action_size == 1 and env.observation_shapes() == {"state": (4,)}
         cfg = loops.make_config({"env_id": "BraxInvertedPendulumTest", "num_envs": 32, "total_steps": 50_000,
                                  "seed": 0, "eval_at_end": False},
-                                {"unroll_length": 20, "batch_size": 32, "num_minibatches": 4, "learning_rate": 1e-3}, {})
+                                {"unroll_length": 20, "batch_size": 32, "num_minibatches": 4, "learning_rate": 1e-3},
+                                {})
         returns = [r["episode_return"] for r in loops.train(cfg, verbose=False).metrics]
     finally:  # other tests in this process list the registered envs
         core._REGISTRY.pop("BraxInvertedPendulumTest", None)  # noqa: SLF001

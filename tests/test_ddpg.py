@@ -137,7 +137,8 @@ def test_trajopt_exploration_acts_within_bounds_and_off_the_actor():
 def test_the_r_plus_q_objective_learns_a_reward_model_and_plans_with_it():
     cfg, env, learner = _learner(exploration="trajopt", objective="r+q", horizon=3, lbfgs_iterations=5, grad_steps=4)
     state = learner.init(jax.random.PRNGKey(0))
-    assert state.reward_model is not None and _learner(exploration="trajopt")[2].init(jax.random.PRNGKey(0)).reward_model is None
+    assert (state.reward_model is not None
+            and _learner(exploration="trajopt")[2].init(jax.random.PRNGKey(0)).reward_model is None)
     batch = _batch(env, ready=True, grad_steps=4)
     x_next = batch.samples["next_obs"]["state"]
     batch = batch.replace(samples={**batch.samples, "reward": jnp.tanh(x_next[..., 0] - x_next[..., 1])})  # r(s')

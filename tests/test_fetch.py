@@ -100,11 +100,13 @@ def test_observation_meaning(envs, name):
     np.testing.assert_allclose(np.asarray(state.obs["observation"]), expected, atol=2e-5, rtol=1e-5)
     achieved = d.site("robot0:grip" if name == "FetchReach" else "object0").xpos
     np.testing.assert_allclose(state.obs["achieved_goal"], achieved, atol=1e-5)
-    np.testing.assert_array_equal(state.obs["state"], np.concatenate([state.obs["observation"], state.obs["desired_goal"]]))
+    np.testing.assert_array_equal(state.obs["state"],
+                                  np.concatenate([state.obs["observation"], state.obs["desired_goal"]]))
     offsets = [achieved - np.asarray(state.obs["desired_goal"])] + ([] if name == "FetchReach" else [achieved - grip])
     np.testing.assert_allclose(state.obs["object"], np.concatenate(offsets), atol=1e-5)
     if name != "FetchPickAndPlace":
-        assert np.all(np.asarray(state.obs["observation"])[[3, 4] if name == "FetchReach" else [9, 10]] == 0), "fingers pinned"
+        assert np.all(np.asarray(state.obs["observation"])[[3, 4] if name == "FetchReach" else [9, 10]] == 0), (
+            "fingers pinned")
 
 
 def test_reward_and_success_at_threshold(envs):
@@ -137,7 +139,8 @@ def test_reset_ranges(envs, name):
     else:
         np.testing.assert_allclose(lift, 0.0, atol=1e-6)
     obj = np.asarray(states.obs["achieved_goal"])[:, :2] - anchor[:2]
-    assert np.all(np.abs(obj) <= task.obj_range + 2e-3) and np.all(np.linalg.norm(obj, axis=1) >= fetch.OBJECT_MIN_DIST - 2e-3)
+    assert (np.all(np.abs(obj) <= task.obj_range + 2e-3)
+            and np.all(np.linalg.norm(obj, axis=1) >= fetch.OBJECT_MIN_DIST - 2e-3))
 
 
 def test_episodes_truncate_at_50(envs):
@@ -253,7 +256,8 @@ def test_demo_cache_is_keyed_by_expert_version_and_rewritten_when_damaged(tmp_pa
     assert calls == [10] and len(train) == 6 and len(held_out) == 4
     (path,) = tmp_path.glob("*.npz")
     version = experts.version(env)
-    assert path.name.startswith(f"FetchReach_10_seed0_{version}_") and demos.read_header(path)["expert_version"] == version
+    assert (path.name.startswith(f"FetchReach_10_seed0_{version}_")
+            and demos.read_header(path)["expert_version"] == version)
     demos.cached_split(env, 6, 4, cache=tmp_path, verbose=False)
     assert calls == [10], "the cache is reused"
     path.write_bytes(path.read_bytes()[:100])  # e.g. a killed writer of an older mjxrl
@@ -267,7 +271,8 @@ def test_demo_cache_is_keyed_by_expert_version_and_rewritten_when_damaged(tmp_pa
     demos.cached_split(env, 6, 4, cache=tmp_path, verbose=False)
     assert calls == [10, 10, 10] and len(list(tmp_path.glob("*.npz"))) == 2 and path.exists()
     # so is another model setting of the same task
-    monkeypatch.setattr(env, "config", dataclasses.replace(env.config, solver_iterations=env.config.solver_iterations + 1))
+    monkeypatch.setattr(env, "config",
+                        dataclasses.replace(env.config, solver_iterations=env.config.solver_iterations + 1))
     demos.cached_split(env, 6, 4, cache=tmp_path, verbose=False)
     assert calls == [10, 10, 10, 10] and len(list(tmp_path.glob("*.npz"))) == 3
 

@@ -191,7 +191,8 @@ def tracking_run(env, oracle: Oracle, task: str, n: int = TRACK_ENVS, steps: int
     actions = np.random.default_rng(seed).uniform(-1.0, 1.0, (n, steps, 4))
     ref = oracle.replay(actions)
     ours = our_replay(env, starts, actions)
-    ref_obs = {k: np.concatenate([ref0[k][:, None], ref[k]], axis=1) for k in ("observation", "achieved_goal", "desired_goal")}
+    ref_obs = {k: np.concatenate([ref0[k][:, None], ref[k]], axis=1)
+               for k in ("observation", "achieved_goal", "desired_goal")}
     return ours, ref_obs, ref0
 
 
@@ -210,7 +211,8 @@ def test_observation_tracking(task, oracle, fetch_envs):
     failures = []
     for name, d in dev.items():
         s = summarize(d)
-        print(f"  {name:16s} step1 {s['step1']:.2e}  median {s['median']:.2e} (tol {tol[name]:.1e})  max {s['max']:.2e}")
+        print(f"  {name:16s} step1 {s['step1']:.2e}  median {s['median']:.2e} (tol {tol[name]:.1e})  "
+              f"max {s['max']:.2e}")
         if not s["median"] <= tol[name]:
             failures.append(f"{name} median {s['median']:.3g} > {tol[name]}")
         if name in MAX_TOL and not s["max"] <= MAX_TOL[name]:
@@ -293,7 +295,8 @@ def oracle_expert(oracle: Oracle, task: str, n: int, seed: int, steps: int = 50)
     keys = jax.random.split(jax.random.key(seed), n)
     ref0 = obs = oracle.reset(f"{task}-v4", n, seed)
     for _ in range(steps):
-        action = policy({k: jnp.asarray(obs[k], jnp.float32) for k in ("observation", "desired_goal", "achieved_goal")}, keys)
+        action = policy({k: jnp.asarray(obs[k], jnp.float32)
+                         for k in ("observation", "desired_goal", "achieved_goal")}, keys)
         obs = oracle.step(np.asarray(action, np.float64))
     return obs["is_success"], ref0
 
@@ -328,7 +331,8 @@ def expert_check(task, oracle, env, n_oracle: int, n_ours: int) -> None:
     se_paired = max(float(diff.std()), 1.0 / n_oracle) / np.sqrt(n_oracle)
     tol_paired = SUCCESS_MARGIN[task] + 3 * se_paired
     print(f"\n{task}: expert success oracle {p_ref:.3f} (n={n_oracle}), ours on the same starts {p_paired:.3f} "
-          f"(discordant {int(np.abs(diff).sum())}; tol {tol_paired:.3f}), ours evaluate {ours:.3f} (n={n_ours}; tol {tol:.3f})")
+          f"(discordant {int(np.abs(diff).sum())}; tol {tol_paired:.3f}), "
+          f"ours evaluate {ours:.3f} (n={n_ours}; tol {tol:.3f})")
     assert abs(p_paired - p_ref) <= tol_paired, f"{task} paired: ours {p_paired} oracle {p_ref} > {tol_paired:.3f}"
     assert abs(ours - p_ref) <= tol, f"{task}: ours {ours} oracle {p_ref} > {tol:.3f}"
 

@@ -109,7 +109,8 @@ def test_goal_sampling_matches(oracle):
         which = moved[~initial, :4].argmax(axis=1)
         thumb = goals[~initial].reshape(-1, 5, 3)[:, shadow_hand.THUMB]
         tinit = init.reshape(5, 3)[shadow_hand.THUMB]
-        meeting = thumb + shadow_hand.TIP_BACKOFF * (thumb - tinit) / np.linalg.norm(thumb - tinit, axis=1, keepdims=True)
+        meeting = (thumb + shadow_hand.TIP_BACKOFF * (thumb - tinit)
+                   / np.linalg.norm(thumb - tinit, axis=1, keepdims=True))
         return initial, which, meeting - np.asarray(env.palm_xpos)
 
     (ini, which, off), (rini, rwhich, roff) = summary(ours), summary(ref["goal"])
@@ -131,7 +132,9 @@ def test_goal_sampling_matches(oracle):
     if np.abs(off.std(0) / roff.std(0) - 1).max() > 0.15:  # 5 sigma of a std ratio at n ~ 900
         failures.append(f"meeting point std {off.std(0)} vs {roff.std(0)}")
     # the farthest a goal tip moves from its initial position: same range
-    np.testing.assert_allclose(np.sort(np.linalg.norm(ours.reshape(-1, 5, 3) - init.reshape(5, 3), axis=-1).max(1))[[0, -1]],
-                               np.sort(np.linalg.norm(ref["goal"].reshape(-1, 5, 3) - init.reshape(5, 3), axis=-1).max(1))[[0, -1]],
+    np.testing.assert_allclose(np.sort(np.linalg.norm(ours.reshape(-1, 5, 3) - init.reshape(5, 3),
+                                                      axis=-1).max(1))[[0, -1]],
+                               np.sort(np.linalg.norm(ref["goal"].reshape(-1, 5, 3) - init.reshape(5, 3),
+                                                      axis=-1).max(1))[[0, -1]],
                                atol=0.02)
     assert not failures, "; ".join(failures)

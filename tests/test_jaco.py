@@ -58,7 +58,8 @@ def test_model_edits(clear):
     assert m.nu == 9 and m.njnt == 9 + 2 and clear.dt == pytest.approx(0.05) and clear.episode_length == 1000
     np.testing.assert_allclose(m.actuator_gainprm[:, 0], [500] * 6 + [10] * 3)
     np.testing.assert_allclose(m.actuator_biasprm[:, 2], [-500] * 6 + [-10] * 3)
-    np.testing.assert_allclose(m.actuator_ctrlrange[:, 1], np.deg2rad([36] * 3 + [48] * 3).tolist() + [5] * 3, rtol=1e-6)
+    np.testing.assert_allclose(m.actuator_ctrlrange[:, 1], np.deg2rad([36] * 3 + [48] * 3).tolist() + [5] * 3,
+                               rtol=1e-6)
     np.testing.assert_allclose(m.actuator_forcerange[:, 1], [30.5] * 3 + [6.8] * 3 + [1] * 3)
     assert [mjxrl.make(n, impl="native", pixels=False).episode_length for n in ("JacoLift", "JacoStack")] == [100, 500]
     # each capsule is fitted to its mesh: most vertices inside

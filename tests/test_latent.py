@@ -20,7 +20,8 @@ def test_encoder_embeds_on_the_unit_sphere_frame_by_frame():
     assert z.shape == (2, 60)
     np.testing.assert_allclose(np.linalg.norm(np.asarray(z).reshape(2, 3, 20), axis=-1), 1.0, rtol=1e-5)
     for i in range(3):  # oldest frame first, each embedded alone
-        np.testing.assert_allclose(z[:, 20 * i: 20 * (i + 1)], enc.apply(params, stack[..., 3 * i: 3 * i + 3]), atol=1e-6)
+        np.testing.assert_allclose(z[:, 20 * i: 20 * (i + 1)], enc.apply(params, stack[..., 3 * i: 3 * i + 3]),
+                                   atol=1e-6)
 
 
 def test_contrastive_term_on_hand_made_embeddings():
@@ -59,7 +60,8 @@ def test_autoencoder_learns_to_reconstruct_and_keeps_neighbours_close():
         return models.autoencoder_loss(enc, dec, p, *mb, margin=0.5)
 
     before = loss(params, sample(jax.random.PRNGKey(5)))[1]
-    params, _, _ = jax.jit(lambda p: optim.sampled(opt, loss, p, opt.init(p), sample, jax.random.PRNGKey(2), 600))(params)
+    params, _, _ = jax.jit(lambda p: optim.sampled(opt, loss, p, opt.init(p), sample,
+                                                   jax.random.PRNGKey(2), 600))(params)
     after = loss(params, sample(jax.random.PRNGKey(5)))[1]
     assert float(after["reconstruction"]) < 0.5 * float(before["reconstruction"])
     z = np.asarray(enc.apply(params["encoder"], images))
@@ -159,7 +161,8 @@ def test_a_frozen_encoder_embeds_the_pixel_cheetah_for_a_learner():
     assert "pixels" not in e1.obs and e1.obs["latent"].shape == (60,) and "state" in e1.obs
     np.testing.assert_allclose(np.linalg.norm(np.asarray(e1.obs["latent"]).reshape(3, 20), axis=1), 1.0, rtol=1e-5)
     np.testing.assert_array_equal(np.asarray(e1.task.hidden[..., :6]), np.asarray(e0.task.hidden[..., 3:]))
-    np.testing.assert_allclose(e1.obs["latent"][:40], e0.obs["latent"][20:], atol=1e-6)  # the stack's embedding shifts too
+    # the stack's embedding shifts too
+    np.testing.assert_allclose(e1.obs["latent"][:40], e0.obs["latent"][20:], atol=1e-6)
     with pytest.raises(ValueError, match="the env has no observation 'rgb'; it has: pixels, state"):
         wrappers.Embed(env, lambda x: x, in_key="rgb").reset(jax.random.PRNGKey(0))
 

@@ -124,7 +124,8 @@ def test_composed_learner_relabels_with_the_model_before_its_update():
     a1, _, _ = composed.act(state, {"state": jnp.ones((4, 3))}, None, jax.random.PRNGKey(9))
     a2, _, _ = policy.act(state.policy, {"state": jnp.ones((4, 3))}, None, jax.random.PRNGKey(9))
     np.testing.assert_array_equal(a1, a2)  # the composition acts with the policy alone
-    clash = learner_lib.with_model(policy, learner_lib.Learner(init=lambda k: (), update=lambda s, b, k: (s, {"kl": 0.0})))
+    clash = learner_lib.with_model(policy, learner_lib.Learner(init=lambda k: (),
+                                                               update=lambda s, b, k: (s, {"kl": 0.0})))
     with pytest.raises(ValueError, match="both report metrics"):
         clash.update(clash.init(jax.random.PRNGKey(0)), batch, jax.random.PRNGKey(1))
 

@@ -1,4 +1,5 @@
-"""PPO learns PointMassEasy (MLP and LSTM policies; advantages per batch or per minibatch) within a CPU-minute budget, fixed seeds."""
+"""PPO learns PointMassEasy (MLP and LSTM policies; advantages per batch or per minibatch) within a CPU-minute budget,
+fixed seeds."""
 
 from __future__ import annotations
 
@@ -53,7 +54,8 @@ def test_ppo_learns_point_mass(ppo_over, steps, seeds):
     # random policy: ~1 per 500-step episode (the target is 1.5 cm wide); reaching it and
     # holding it earns up to ~450
     assert max(first) < 10, f"task too easy at start: {first}"
-    msg = f"no learning: first {np.round(first, 2)}, last {np.round(last, 1)}, curves {[np.round(c, 0) for c in curves]}"
+    msg = (f"no learning: first {np.round(first, 2)}, last {np.round(last, 1)}, "
+           f"curves {[np.round(c, 0) for c in curves]}")
     if seeds == 1:
         assert last[0] > 150, msg
     else:  # most seeds learn, and the seeds learn on average

@@ -37,7 +37,7 @@ def test_nan_env_is_reset_and_counted():
     assert 0 < poisoned.sum() < 8, "the seed must poison some envs but not all"
     step = jax.jit(vec.step)
     for _ in range(3):
-        prev, state = state, step(state, jnp.zeros((8, 2)))
+        state = step(state, jnp.zeros((8, 2)))
     np.testing.assert_array_equal(state.stats.nan_reset, poisoned)
     np.testing.assert_array_equal(state.terminated, poisoned)
     assert np.all(np.isfinite(state.obs["state"])), "NaN envs start a fresh episode"

@@ -196,7 +196,8 @@ def test_domain_randomised_model_fields_on_every_backend():
     assert native_v[0, 0] > native_v[1, 0] > native_v[2, 0] > 0
     np.testing.assert_allclose(native_v, jax_v, rtol=1e-4, atol=1e-6)
     # params do not leak into later calls without them
-    default = _randomised_point_mass_velocity("native", np.array([mjxrl.make("PointMassEasy").physics.mj_model.body_mass[1]]))
+    default = _randomised_point_mass_velocity("native",
+                                              np.array([mjxrl.make("PointMassEasy").physics.mj_model.body_mass[1]]))
     env = mjxrl.make("PointMassEasy", impl="native", **SMALL_ENV)
     data = physics.reset_data(env.physics, jnp.zeros(2))
     for _ in range(3):
@@ -253,7 +254,8 @@ def test_warp_without_warp_lang_is_a_clear_error(monkeypatch):
 
 
 @pytest.mark.skipif(
-    __import__("importlib.util").util.find_spec("warp") is None, reason="MJX-Warp needs warp-lang (pip install warp-lang)"
+    __import__("importlib.util").util.find_spec("warp") is None,
+    reason="MJX-Warp needs warp-lang (pip install warp-lang)",
 )
 def test_warp_agrees_with_native_on_point_mass():
     out = {}

@@ -12,5 +12,6 @@ def test_every_package_is_listed_in_pyproject():
     listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
     found = {".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "mjxrl").rglob("__init__.py")}
     missing = found - listed
-    assert not missing, f"add {sorted(missing)} to [tool.setuptools] packages in pyproject.toml (else the wheel lacks them)"
+    assert not missing, (f"add {sorted(missing)} to [tool.setuptools] packages in pyproject.toml "
+                         "(else the wheel lacks them)")
     assert "mjxrl.envs" in listed

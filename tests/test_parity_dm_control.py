@@ -4,9 +4,10 @@ Tolerance: MJX runs in float32 and MuJoCo in float64. With the suite's own solve
 limits (Newton 100/50) the remaining difference is float32 round-off: measured max
 8e-5 absolute on observations whose magnitude reaches 65 (joint velocities), i.e.
 ~1e-6 relative, and 4e-7 on rewards, over 120 steps from 3 random states. We allow
-1e-3 / 1e-5 (about 10x the measurement). CheetahRun's default limits (4/8, as Playground, with MJX's contact limits) leave Newton unconverged at some contact events: measured max 0.057 on
-observations (0.1% of their range) and 1.1e-4 on rewards; the default-settings case
-allows 0.2 / 1e-3 so that a regression in the default model still fails.
+1e-3 / 1e-5 (about 10x the measurement). CheetahRun's default limits (4/8, as Playground,
+with MJX's contact limits) leave Newton unconverged at some contact events: measured max
+0.057 on observations (0.1% of their range) and 1.1e-4 on rewards; the default-settings
+case allows 0.2 / 1e-3 so that a regression in the default model still fails.
 
 Every case runs on both backends. ``native`` is float64 like dm_control: with the
 suite solver the difference is the float32 cast of the start state and outputs

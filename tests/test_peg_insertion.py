@@ -86,7 +86,8 @@ def test_reward_and_termination_on_placed_states():
     for name, (tip, grip, (reward, terminated, success)) in cases.items():
         s = _placed(env, tip, grip)
         r, done, ok = jax.device_get(env.outcome(s.data))
-        assert r == pytest.approx(reward, abs=1e-4) and bool(done) == terminated and bool(ok) == success, (name, r, done, ok)
+        assert (r == pytest.approx(reward, abs=1e-4) and bool(done) == terminated
+                and bool(ok) == success), (name, r, done, ok)
     # the same through a step: the hand moved out of the box ends the episode with -1
     s = _placed(env, (tx, ty, 0.3), (0.19, 0.0, 0.36))
     out = jax.jit(env.step)(s, jnp.array([-1.0, 0, 0, 0, 0, 0]))
@@ -148,7 +149,8 @@ def test_demos_keep_failures_and_replay_exactly(tmp_path):
 
     states = replay(jnp.asarray(back.actions[i]))
     done = int(np.argmax(back.metrics["success"][i] > 0.5))  # the recorded episode holds after it ends
-    np.testing.assert_allclose(np.asarray(states.data.qpos[: done + 1]), back.physics["qpos"][i, 1 : done + 2], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(states.data.qpos[: done + 1]), back.physics["qpos"][i, 1 : done + 2],
+                               atol=1e-6)
     assert float(states.metrics["success"][done]) == 1.0
 
 

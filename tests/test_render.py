@@ -199,7 +199,8 @@ def test_render_convenience_call_and_errors():
     hidden = render.make_scene(m, "side", hidden_geoms=["ground"])
     assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "ground") not in hidden.geom_ids
     spec = mujoco.MjSpec.from_string('<mujoco><asset><hfield name="h" nrow="2" ncol="2" size="1 1 1 1"/></asset>'
-                                     '<worldbody><geom type="hfield" hfield="h"/><camera name="c"/></worldbody></mujoco>')
+                                     '<worldbody><geom type="hfield" hfield="h"/><camera name="c"/></worldbody>'
+                                     '</mujoco>')
     with pytest.raises(ValueError, match="does not render; hide it"):
         render.make_scene(spec.compile(), "c")
     if not render.warp_available():

@@ -225,7 +225,8 @@ def test_a_damaged_checkpoint_is_detected_and_the_newest_intact_one_used(tmp_pat
     assert "using checkpoint 2 instead" in capsys.readouterr().err
     # resuming moves the damaged step aside and trains it again
     assert cli.main(_resume_args(out, 6)) == 0
-    assert "moved it to" in capsys.readouterr().err and len(list((tmp_path / "run" / "checkpoints.damaged").iterdir())) == 1
+    assert ("moved it to" in capsys.readouterr().err
+            and len(list((tmp_path / "run" / "checkpoints.damaged").iterdir())) == 1)
     assert _iterations(out) == [2, 4, 6] and checkpoint.all_steps(out / "checkpoints") == [2, 4, 6]
     for step in (2, 4, 6):
         _damage(out / "checkpoints" / str(step))

@@ -42,7 +42,8 @@ def test_spec_and_model_edits(env):
     assert not m.geom_contype.any() and not m.geom_conaffinity.any() and not m.geom_margin.any()
     assert m.npair == 0 and m.nsensor == 0
     assert mjxrl.make("HandReach", impl="native", finger_contacts=True).physics.mj_model.npair == 19
-    assert env.observation_shapes() == {"observation": (63,), "achieved_goal": (15,), "desired_goal": (15,), "state": (78,)}
+    assert env.observation_shapes() == {"observation": (63,), "achieved_goal": (15,), "desired_goal": (15,),
+                                        "state": (78,)}
     # the start is the reference's DEFAULT_INITIAL_QPOS, at rest
     for name, value in shadow_hand.DEFAULT_INITIAL_QPOS.items():
         assert float(env.initial_qpos[m.jnt_qposadr[m.joint(name).id]]) == pytest.approx(value, abs=1e-6)
@@ -145,7 +146,8 @@ def test_episodes_truncate_at_50(env):
 def test_exact_reset_replays_episode(env):
     start, traj, actions = _random_rollout(env, steps=12, seed=5, num=3)
     replay_start = jax.vmap(env.reset_to)(start.task.start, start.key)
-    again = jax.jit(lambda s, acts: jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a),) * 2, s, acts)[1])(replay_start, actions)
+    again = jax.jit(lambda s, acts: jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a),) * 2, s,
+                                                 acts)[1])(replay_start, actions)
     np.testing.assert_array_equal(np.asarray(again.obs["observation"]), np.asarray(traj.obs["observation"]))
     np.testing.assert_array_equal(np.asarray(again.task.goal), np.asarray(traj.task.goal))
 
@@ -222,6 +224,7 @@ def test_native_agrees_with_mjx_jax(env):
         out[name] = np.asarray(jax.jit(run)(keys, actions))
     dq = np.abs(out["native"][..., :24] - out["jax"][..., :24]).max(axis=(1, 2))
     dtip = np.abs(out["native"][..., 48:] - out["jax"][..., 48:]).max(axis=(1, 2))
-    print(f"\nHandReach native vs jax: joints {np.array2string(dq, precision=1)}\n tips {np.array2string(dtip, precision=1)}")
+    print(f"\nHandReach native vs jax: joints {np.array2string(dq, precision=1)}\n"
+          f" tips {np.array2string(dtip, precision=1)}")
     assert dq[0] < 1e-4 and dq.max() < 5e-4, dq
     assert dtip[0] < 1e-5 and dtip.max() < 1e-5, dtip

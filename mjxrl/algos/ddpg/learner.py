@@ -156,7 +156,8 @@ def make(config: DDPGConfig, obs_spec: Any, action_size: int) -> learner_lib.Lea
             # Eq. 9 at the state the step reached, whose reward is the stored one (the reward is
             # a function of the state): V(s') on r(s') + gamma d V'(Psi(s', pi'(s'))); off-policy,
             # as nothing depends on the action that led there
-            y = r * config.reward_scaling + config.discounting * d * q(target_critic, x_next, mu(target_actor, x_next), pd)
+            y = r * config.reward_scaling + config.discounting * d * q(target_critic, x_next,
+                                                                       mu(target_actor, x_next), pd)
             pred = critic.apply(pc, x_next)[..., 0]
         else:  # Eq. 7
             y = r * config.reward_scaling + config.discounting * d * q(target_critic, x_next, mu(target_actor, x_next))

@@ -92,7 +92,8 @@ def parameter_noise(config: ExplorationConfig, state_size: int, action_size: int
         x = batch.obs[STATE_KEY].reshape(-1, state_size)
         probe = _perturb(state.params, state.sigma, key)
         dist = jnp.sqrt(jnp.mean((jnp.tanh(net.apply(probe, x)) - jnp.tanh(net.apply(state.params, x))) ** 2))
-        sigma = jnp.where(dist > config.noise_target, state.sigma / config.noise_adapt, state.sigma * config.noise_adapt)
+        sigma = jnp.where(dist > config.noise_target, state.sigma / config.noise_adapt,
+                          state.sigma * config.noise_adapt)
         return state.replace(sigma=sigma), {"noise_sigma": sigma, "noise_distance": dist}
 
     return learner_lib.Learner(init=init, update=update, act=act, initial_carry=initial_carry)

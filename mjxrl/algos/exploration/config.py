@@ -35,7 +35,8 @@ class ExplorationConfig:
     buffer_episodes: int = 0  # Z_I capacity; 0: every episode of the run
     stabilise: bool = True
     delta: float = 1.5
-    warmup_samples: int = -1  # random-action samples first for adversarial/curiosity/noise; -1: 30K on HandReach, else 0
+    # random-action samples first for adversarial/curiosity/noise; -1: 30K on HandReach, else 0
+    warmup_samples: int = -1
     noise_init: float = 0.1
     noise_target: float = 0.2
     noise_adapt: float = 1.01

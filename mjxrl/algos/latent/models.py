@@ -151,7 +151,8 @@ def train_autoencoder(episodes: jax.Array, key: jax.Array, steps: int = 2000, ba
 
     encoder, decoder = Encoder(latent_size, channels), Decoder(h, channels)
     k_enc, k_dec, k_train = jax.random.split(key, 3)
-    params = {"encoder": encoder.init(k_enc, episodes[0, :1]), "decoder": decoder.init(k_dec, jnp.zeros((1, latent_size)))}
+    params = {"encoder": encoder.init(k_enc, episodes[0, :1]),
+              "decoder": decoder.init(k_dec, jnp.zeros((1, latent_size)))}
     opt = optax.adam(learning_rate)
 
     def loss(p, mb):
@@ -189,7 +190,8 @@ def load_encoder(path: str | pathlib.Path) -> tuple[Encoder, dict]:
     """``(encoder, params)`` from a file of :func:`save_encoder` (a clear error if it is not one)."""
     path = pathlib.Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no encoder file at {path}; train one with mjxrl.algos.latent.models.train_autoencoder "
+        raise FileNotFoundError(f"no encoder file at {path}; train one with "
+                                "mjxrl.algos.latent.models.train_autoencoder "
                                 "and save_encoder (experiments/latent_ddpg.py does both)")
     try:
         payload = serialization.msgpack_restore(path.read_bytes())

@@ -102,7 +102,8 @@ class PPOConfig:
         if self.learning_rate <= 0:
             raise ValueError(f"ppo.learning_rate must be > 0, got {self.learning_rate}")
         if self.value_learning_rate < 0:
-            raise ValueError(f"ppo.value_learning_rate must be >= 0 (0: ppo.learning_rate), got {self.value_learning_rate}")
+            raise ValueError(f"ppo.value_learning_rate must be >= 0 (0: ppo.learning_rate), "
+                             f"got {self.value_learning_rate}")
         nets.activation(self.activation)
         if self.policy_pixels_key and not self.recurrent:
             raise ValueError("ppo.policy_pixels_key needs ppo.recurrent=true (pixels and proprioception meet in "
@@ -122,4 +123,5 @@ class PPOConfig:
         if self.compute_dtype != "float32" and self.recurrent:
             raise ValueError("ppo.compute_dtype='bfloat16' covers MLP networks only; use float32 with recurrent=True")
         if self.matmul_precision not in ("highest", "high", "default"):
-            raise ValueError(f"ppo.matmul_precision must be one of highest, high, default; got {self.matmul_precision!r}")
+            raise ValueError(f"ppo.matmul_precision must be one of highest, high, default; "
+                             f"got {self.matmul_precision!r}")

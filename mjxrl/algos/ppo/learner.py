@@ -124,10 +124,12 @@ def make(
     config.validate()
     shapes = _shapes(obs_spec)
     if isinstance(shapes, dict):
-        for k in {config.policy_obs_key, config.value_obs_key} | ({config.policy_pixels_key, config.aux_obs_key} - {""}):
+        for k in ({config.policy_obs_key, config.value_obs_key}
+                  | ({config.policy_pixels_key, config.aux_obs_key} - {""})):
             if k not in shapes:
                 raise ValueError(f"observation key {k!r} not produced by the env; available: {', '.join(shapes)} "
-                                 f"(set ppo.policy_obs_key / ppo.value_obs_key / ppo.policy_pixels_key / ppo.aux_obs_key)")
+                                 f"(set ppo.policy_obs_key / ppo.value_obs_key / ppo.policy_pixels_key / "
+                                 "ppo.aux_obs_key)")
         norm_spec: Any = {k: jax.ShapeDtypeStruct(s, jnp.float32) for k, s in shapes.items() if len(s) == 1}
     else:
         norm_spec = jax.ShapeDtypeStruct(shapes, jnp.float32)
@@ -227,7 +229,8 @@ def _update(config, opt, action_size, constrain_minibatches, state: PPOState, ba
     if n_seq != config.num_sequences:
         raise ValueError(f"PPO got {n_seq} sequences; ppo.batch_size x ppo.num_minibatches = {config.num_sequences}")
     if config.normalize_observations:
-        state = state.replace(normalizer=running_statistics.update(state.normalizer, _stats_obs(state.normalizer, batch.obs)))
+        state = state.replace(normalizer=running_statistics.update(state.normalizer,
+                                                                   _stats_obs(state.normalizer, batch.obs)))
     data = _prepare(config, action_size, state, batch)
     # optimise `params` as given or as one flat vector (see PPOConfig.flat_optimizer)
     params, unravel = ravel_pytree(state.params) if config.flat_optimizer else (state.params, lambda p: p)

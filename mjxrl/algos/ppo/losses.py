@@ -95,7 +95,8 @@ def minibatch_advantages(value_params, normalizer, config: PPOConfig, data: Upda
     last = jax.lax.stop_gradient(networks.value(value_params, normalizer, config, last_obs))
     done = batch.terminated | batch.truncated
     next_v = jnp.where(done, data.next_value, jnp.concatenate([v[:, 1:], last[:, None]], axis=1))
-    adv, targets = gae(data.reward, v, next_v, batch.terminated, done, config.discounting, config.gae_lambda, unroll=True)
+    adv, targets = gae(data.reward, v, next_v, batch.terminated, done, config.discounting, config.gae_lambda,
+                       unroll=True)
     return (normalised(adv) if config.normalize_advantage else adv), targets
 
 

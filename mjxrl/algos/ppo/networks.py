@@ -117,7 +117,8 @@ def replay_policy(params, normalizer, config: PPOConfig, action_size: int, obs, 
     return jnp.swapaxes(mean, 0, 1), jnp.swapaxes(std, 0, 1)
 
 
-def init_params(k_pi: jax.Array, k_v: jax.Array, config: PPOConfig, obs_shapes: Any, action_size: int) -> dict[str, Any]:
+def init_params(k_pi: jax.Array, k_v: jax.Array, config: PPOConfig, obs_shapes: Any,
+                action_size: int) -> dict[str, Any]:
     """Fresh policy (``k_pi``) and value (``k_v``) parameters for observations of ``obs_shapes``
     (a dict of shapes, or one shape for flat observations)."""
     pi_obs = jnp.zeros(select(obs_shapes, config.policy_obs_key))
