@@ -34,6 +34,22 @@ RESULTS_ENV = "MJXRL_BENCH_RESULTS"
 DEVICE_TAG_ENV = "MJXRL_BENCH_DEVICE_TAG"
 
 
+def oracle_module(name: str) -> Any:
+    """A module of the repository's ``tests/`` folder (the oracles the tests compare against, which
+    benchmarks measure beside mjxrl), imported by path: ``tests`` is not a package."""
+    import importlib.util
+
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, ROOT / "tests" / f"{name}.py")
+    if spec is None or spec.loader is None:
+        raise ImportError(f"no tests/{name}.py under {ROOT}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
 def versions() -> dict[str, str]:
     """Versions of everything that shapes the numbers."""
     out = {"python": platform.python_version()}

@@ -26,8 +26,6 @@ largest distance. Success is at the last step.
 from __future__ import annotations
 
 import argparse
-import pathlib
-import sys
 import time
 
 import jax
@@ -39,8 +37,8 @@ from benchmarks import common
 from mjxrl import core, experts, physics
 from mjxrl.envs import fetch, fetch_reference
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
-from oracle_client import Oracle, ensure_oracle_python  # noqa: E402
+_oracle = common.oracle_module("oracle_client")  # gymnasium-robotics on MuJoCo 3.3.7, the tests' oracle
+Oracle, ensure_oracle_python = _oracle.Oracle, _oracle.ensure_oracle_python
 
 OBS_KEYS = ("observation", "achieved_goal", "desired_goal")
 

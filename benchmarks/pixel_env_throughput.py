@@ -36,11 +36,11 @@ import mujoco
 import numpy as np
 
 from benchmarks.common import (Results, add_env_set_argument, device_name, output_path, parse_env_sets, parser,
-                               source_commit, start_states, versions)
+                               source_commit, start_states, oracle_module, versions)
 from benchmarks.train_throughput import raw_step_runner
 from mjxrl import core, native, physics
-from mjxrl.render_reference import reference_frames
 
+reference_frames = oracle_module("render_oracle").reference_frames  # MuJoCo's renderer, the tests' oracle
 CAMERAS = {"CheetahRunPixels": "side", "PegInsertion": "ee_cam"}
 
 

@@ -2,7 +2,7 @@
 
 Scenes: ``cheetah`` (CheetahRun, camera ``side``: a plane and 8 capsules) and ``tabletop``
 (the Fetch arm's meshes over its table with blocks and one primitive of each other kind,
-``mjxrl.render_reference.tabletop_model``, camera ``external_camera_0``). States: random
+``tests/render_oracle.py``'s ``tabletop_model``, camera ``external_camera_0``). States: random
 joint positions around the model's reference pose, forward kinematics on the host; the
 timed function is ``jit(vmap(render_poses))`` returning the uint8 RGB frames (what the
 pixel wrapper costs per step once poses exist). The reference is ``mujoco.Renderer``
@@ -27,11 +27,12 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from benchmarks.common import (add_env_set_argument, device_name, output_path, parse_env_sets, parser, versions,
-                               write_rows)
+from benchmarks.common import (add_env_set_argument, device_name, output_path, parse_env_sets, parser, oracle_module,
+                               versions, write_rows)
 from mjxrl import core, render
-from mjxrl.render_reference import reference_frames, tabletop_model
 
+_oracle = oracle_module("render_oracle")  # MuJoCo's renderer and the tabletop scene, the tests' oracle
+reference_frames, tabletop_model = _oracle.reference_frames, _oracle.tabletop_model
 SCENES = ("cheetah", "tabletop")
 
 

@@ -1,18 +1,18 @@
 """Scripted expert of the Kinova Jaco block tasks (``JacoLift``, ``JacoStack``, ``JacoClear``).
 
-Registered in :mod:`mjxrl.experts` (measured success rates there).
+Registered in :mod:`mjxrl.experts`; its success rates and failure counts are measured by
+``benchmarks.expert_success`` and read in ``benchmarks/notes/expert_success.md``.
 
 JacoClear lifts the pair with a side grasp (:func:`expert`): a top-down grasp cannot reach
 pink under orange (the palm collider, its lowest point 7.0 cm above the pinch site, the
 palm mesh's 7.2 cm, rests on orange's top, and the one-hinge fingers' knuckle capsules touch
-orange before the tips reach pink; measured 0.00 with it, and with a lower seam target,
-orange set on pink turned 45 degrees or 12 mm off centre, and a slow pair lift). Its
-failures: 12 episodes lift the pair but lose it before the end (it creeps round the
-finger contacts, which hold each block at nearly a point per finger, until its tilt,
-above about 11 degrees, breaks the stack predicate's 1 cm gap, or pink slips out); 9
-never lift both (1 never lifts orange, 4 never stack it, 4 stack it but the side grasp
-does not lift the pair: in the one inspected the closing fingers tipped pink and lifted
-orange alone). Without turning the hand to keep the pair level: 0.25 (16 episodes).
+orange before the tips reach pink; it never succeeded, nor with a lower seam target, orange
+set on pink turned or off centre, or a slow pair lift). How it fails: the pair is lifted but
+lost before the end (it creeps round the finger contacts, which hold each block at nearly a
+point per finger, until its tilt breaks the stack predicate's 1 cm gap, or pink slips out),
+or both are never lifted (orange never lifted or never stacked, or the closing fingers tip
+pink and lift orange alone). The hand turns to keep the pair level: without that the pair
+falls far more often.
 """
 
 from __future__ import annotations

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from mjxrl import core
+from mjxrl.demos import CollectPreset
 from mjxrl.envs import jaco_kinematics
 from mjxrl.envs import peg_insertion as peg
 
@@ -18,6 +19,10 @@ PEG_HOVER = 0.02  # the peg tip's clearance over the rim while aligning
 PEG_ALIGN = 0.006  # tip within this of the opening's axis (8 mm clearance round the peg): descend
 PEG_STEP = 0.03  # metres of pinch-site travel per agent step at most
 PEG_BOTTOM = 0.004  # the tip's target height over the tube's floor
+# Luck et al. trained the autoencoder and the dynamics on 50 insertion demonstrations, fewer than half
+# of them successful: the expert with this much action noise fails about as often
+# (tests/test_peg_insertion.py bounds its rate); every episode is kept.
+DEMO_PRESET = CollectPreset(episodes=50, expert_noise=0.4, keep_failures=True)
 
 
 def expert(env: peg.PegInsertion) -> Policy:

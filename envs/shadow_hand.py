@@ -41,16 +41,14 @@ Parity with the reference: ``tests/test_hand_oracle.py``; native vs MJX-JAX: joi
 Deviations from the reference model (the same model on every backend):
   * No contacts (default): every geom has ``contype = conaffinity = 0`` and margin 0 and
     the reference's 19 explicit contact pairs (finger and thumb capsules, the palm box
-    against the thumb; condim 1) are deleted; meshes are visual only. Measured cost: the
-    reference *does* make contact in HandReach (1.1 contacts per step under random
-    actions, when fingers close on each other or the thumb meets a finger), so from the
-    same states and actions our joints depart from the reference's by 0.16 rad (median
-    over envs of the max over 20 random-action steps), fingertips by 1.6 cm.
-    ``finger_contacts=True`` keeps the 19 pairs (still nothing else collides): then our
-    model steps bit-identically to the reference XML in MuJoCo 4.0.1 (and 4.0.1 matches
-    3.3.7 to 1e-15), joints within 3e-5 rad of the oracle (median); it compiles and steps
-    slower (``benchmarks/notes/backend_agreement.md``). The expert reaches 0.91 without
-    contacts, 0.59 with them (``mjxrl.envs.shadow_hand_expert``).
+    against the thumb; condim 1) are deleted; meshes are visual only. The cost: the
+    reference *does* make contact in HandReach (when fingers close on each other or the
+    thumb meets a finger), so from the same states and actions our joints depart from the
+    reference's. ``finger_contacts=True`` keeps the 19 pairs (still nothing else collides):
+    then our model steps bit-identically to the reference XML on the same MuJoCo version
+    and agrees with the oracle to float32 rounding; it compiles and steps slower, and the
+    scripted expert succeeds less often with them. The numbers:
+    ``benchmarks/notes/backend_agreement.md`` and ``benchmarks/notes/expert_success.md``.
   * Sensors are deleted (the 24 joint-position sensors duplicate qpos; the 5 touch
     sensors need contacts). Observations never read them.
   * Static bodies are fused into the world (``compiler.fusestatic``): the forearm mount

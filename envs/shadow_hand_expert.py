@@ -147,13 +147,13 @@ def expert(env: shadow_hand.HandReachEnv) -> Policy:
     point noise is then a linear correction. Under ``relative_control`` it asks for the
     same targets, but the reference's relative mapping (centre = J1 + J0 for the coupled
     actuators, reach +-half the range) cannot hold a distal joint curled past half its
-    range, which the meeting poses need: success 0.10 there, vs 0.91 absolute.
+    range, which the meeting poses need, so the expert mostly fails there.
 
     Limits: the ring finger cannot reach the thumb's meeting point within its joint
-    limits (8 mm short at the noise-free goal: about 0.6 of its goals succeed, the other
-    fingers' 0.98-1.0). With ``finger_contacts=True`` the distal capsules also stop the
-    two tips 12-14 mm apart while their goals are 4-8 mm apart (measured rates in the
-    :mod:`mjxrl.experts`)."""
+    limits (8 mm short at the noise-free goal), so it fails on a share of its goals the
+    other fingers do not. With ``finger_contacts=True`` the distal capsules also stop the
+    two tips further apart than their goals put them. Rates per case:
+    ``benchmarks/notes/expert_success.md``."""
     tables = _hand_tables_cached(env)
     relative = env.config.relative_control
     actuators, qpos_slice = env.actuators, env.observation_slices["qpos"]

@@ -164,7 +164,7 @@ def encoder_data(task: str, episodes: int, seed: int = 0) -> np.ndarray:
     (cheetah) random-action episodes."""
     if task in experts.available():
         env = core.make(task)
-        preset = demos_lib.preset(task)
+        preset = demos_lib.preset(env)
         demos, _ = demos_lib.collect(env, episodes, seed=seed, verbose=False, expert_noise=preset.expert_noise,
                                      keep_failures=preset.keep_failures, batch=episodes)  # all kept: no spare frames
         return np.asarray(demos.obs["pixels"])

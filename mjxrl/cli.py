@@ -232,7 +232,7 @@ def _cmd_demos(args) -> int:
     renders = "pixels" in {f.name for f in dataclasses.fields(mjxrl.env_config(args.env_id))}
     env = mjxrl.make(args.env_id, impl=args.impl, threads=args.threads, **({"pixels": args.pixels} if renders else {}))
     out = pathlib.Path(args.out or f"demos/{args.env_id}.npz")
-    pre = demos.preset(args.env_id)
+    pre = demos.preset(env)
     episodes = pre.episodes if args.episodes is None else args.episodes
     noise = pre.expert_noise if args.expert_noise is None else args.expert_noise
     keep_failures = pre.keep_failures if args.keep_failures is None else args.keep_failures

@@ -45,15 +45,11 @@ class CollectPreset:
     keep_failures: bool = False
 
 
-# Luck et al. trained the autoencoder and the dynamics on 50 insertion demonstrations of which
-# 19 succeeded: the expert with this action noise succeeds in ~38 % of episodes
-# (tests/test_peg_insertion.py measures it); every episode is kept.
-PRESETS = {"PegInsertion": CollectPreset(episodes=50, expert_noise=0.4, keep_failures=True)}
-
-
-def preset(env_id: str) -> CollectPreset:
-    """The collection defaults of ``env_id`` (the generic ones for envs without a preset)."""
-    return PRESETS.get(env_id, CollectPreset())
+def preset(env: core.Env | str) -> CollectPreset:
+    """The collection defaults of ``env`` (or an env id): its expert module's ``DEMO_PRESET``, beside
+    the env (:data:`mjxrl.experts.EXPERT_MODULES`); the generic ones for envs without one."""
+    module = experts.expert_module(env)
+    return getattr(module, "DEMO_PRESET", None) or CollectPreset()
 
 
 @dataclasses.dataclass

@@ -8,38 +8,12 @@ grasp, carry, ...) is decided from the geometry every step, so an expert recover
 phase goes wrong. The HandReach expert holds actuator targets calibrated once per model on
 the host (cached under ``$MJXRL_CACHE``, ``~/.cache/mjxrl``).
 
-Measured success (native physics, 1000 episodes, seed 0; floors asserted in
-``tests/test_fetch.py``; reproduce with ``python -m benchmarks.expert_success --episodes
-1000 --out benchmarks/results/cpu-2core/expert_success.json``):
-
-==================  =======  =====
-task                success  floor
-==================  =======  =====
-FetchReach          1.000    0.99
-FetchPush           0.920    0.90
-FetchPickAndPlace   0.977    0.90
-FetchSlide          0.416    0.30
-HandReach           0.910    0.85 (200 episodes)
-==================  =======  =====
-
-HandReach (``benchmarks/results/cpu-2core/expert_success-hand.json``): per goal case over 1000
-episodes, fore/middle/little finger meeting the thumb 0.98/1.00/1.00, the ring finger
-0.60 (its joint limits end 8 mm short of the noise-free goal), "keep the initial tips"
-1.00. With ``finger_contacts=True`` (the reference's finger contact pairs): 0.593
-(``benchmarks/results/cpu-2core/expert_success-hand_contacts.json``): the distal capsules stop the tips 12-14 mm
-apart where the goals put them 4-8 mm apart.
-
-Jaco block tasks (native physics, 100 episodes, seed 0; ``python -m benchmarks.expert_success
---env-ids JacoLift,JacoStack,JacoClear --episodes 100 --out
-benchmarks/results/cpu-2core/expert_success-jaco.json``; success = the final stage at the last step):
-
-==========  =======  ==============================================
-task        success  highest stage reached (episodes per stage)
-==========  =======  ==============================================
-JacoLift    1.00     lift 100
-JacoStack   0.95     reach 3, lift 2, stacked 95
-JacoClear   0.79     reach 1, lift 4, stacked 4, both lifted 91
-==========  =======  ==============================================
+Their success rates are measured, not promised: ``python -m benchmarks.expert_success`` (every
+expert; ``--env-ids JacoLift,JacoStack,JacoClear --episodes 100 --variant jaco`` for the arm's
+block tasks) writes ``benchmarks/results/<device>/expert_success*.json``, and
+``benchmarks/notes/expert_success.md`` reads them (per goal case, per stage reached). The tests
+assert floors under them (``tests/test_fetch.py``, ``tests/test_shadow_hand.py``,
+``tests/test_jaco_expert.py``), so a change that costs an expert its competence fails there.
 
 Failure modes and the expert's design: the module docstring beside each env's expert.
 """
@@ -50,6 +24,7 @@ import hashlib
 import importlib
 import inspect
 import sys
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -114,6 +89,13 @@ def with_noise(policy: Policy, sigma: float) -> Policy:
         return jnp.clip(action + sigma * jax.random.normal(k_noise, action.shape), -1.0, 1.0)
 
     return noisy
+
+
+def expert_module(env: core.Env | str) -> Any:
+    """The module beside ``env``'s family that holds its expert (and its demo preset); ``None`` for an
+    env without a scripted expert."""
+    name = EXPERT_MODULES.get(env if isinstance(env, str) else getattr(env, "env_id", ""))
+    return None if name is None else importlib.import_module(name)
 
 
 def available() -> list[str]:

@@ -37,7 +37,8 @@ STATE_FIELDS = ("time", "qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat"
 MIRRORED = ("time", "qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat")
 # Derived fields carried when an env does not name its own. Every carried field is
 # copied out of MuJoCo and through JAX each step, so envs name just what they read
-# (physics.load(fields=...)): on the cheetah at 1024 envs the default set costs ~15%.
+# (physics.load(fields=...)); the default set is a measurable share of a cheetah step
+# (benchmarks/notes/native_throughput.md).
 DEFAULT_DERIVED = (
     "xpos", "xquat", "xmat", "xipos", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat",
     "sensordata", "subtree_com", "cvel", "qacc", "actuator_force", "ten_length",

@@ -430,3 +430,53 @@ def mj_state(phys: Physics, data) -> np.ndarray:
                 getattr(d, f)[:] = v[idx]
         mujoco.mj_getState(phys.mj_model, d, rows[idx], mujoco.mjtState.mjSTATE_INTEGRATION)
     return rows
+
+
+# --- kinematics and MuJoCo Warp's renderer, for mjxrl.render --------------------------------
+
+_KINEMATIC_MODELS: dict[int, tuple[mujoco.MjModel, Any]] = {}
+
+
+def _kinematic_model(mj_model: mujoco.MjModel):
+    """The MJX-JAX model of ``mj_model``, put once per host model (kept beside it so its id stays unique)."""
+    key = id(mj_model)
+    if key not in _KINEMATIC_MODELS:
+        with jax.ensure_compile_time_eval():  # may be first called while tracing: keep the model concrete
+            _KINEMATIC_MODELS[key] = (mj_model, mjx.put_model(mj_model))
+    return _KINEMATIC_MODELS[key][1]
+
+
+def kinematics(mj_model: mujoco.MjModel, qpos: jax.Array, mocap_pos: jax.Array | None = None,
+               mocap_quat: jax.Array | None = None) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """``(geom_xpos, geom_xmat, cam_xpos, cam_xmat)`` of one simulation at ``qpos`` (and mocap poses):
+    forward kinematics, pure JAX (MJX's), for data that does not carry them (native data carries only
+    what its env asked for). ``xmat``s flat ``[n, 9]`` as MuJoCo's; a model without dofs (a static
+    scene, which MJX cannot scan) is posed on the host."""
+    if mj_model.nq == 0:
+        d = mujoco.MjData(mj_model)
+        mujoco.mj_forward(mj_model, d)
+        return tuple(jnp.asarray(x, jnp.float32) for x in (d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat))
+    m = _kinematic_model(mj_model)
+    d = mjx.make_data(m).replace(qpos=qpos)
+    if mj_model.nmocap and mocap_pos is not None:
+        d = d.replace(mocap_pos=mocap_pos, mocap_quat=mocap_quat)
+    d = mjx.camlight(m, mjx.com_pos(m, mjx.kinematics(m, d)))
+    return d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat
+
+
+def warp_render_context(mj_model: mujoco.MjModel, num_worlds: int, width: int, height: int, camera_id: int):
+    """``(model, context)`` of MuJoCo Warp's batch renderer for ``num_worlds`` simulations, RGB and
+    depth of camera ``camera_id`` only (``impl='warp'`` physics; needs MJX-Warp)."""
+    model = mjx.put_model(mj_model, impl="warp")
+    active = [i == camera_id for i in range(mj_model.ncam)]
+    context = mjx.create_render_context(mj_model, num_worlds, cam_res=(width, height), render_rgb=True,
+                                        render_depth=True, cam_active=active)
+    return model, context
+
+
+def warp_render(model: Any, context: Any, data: Any, camera_id: int, far: float) -> tuple[jax.Array, jax.Array]:
+    """RGB in [0, 1] ``[B, H, W, 3]`` and depth in metres ``[B, H, W, 1]`` of a batch of Warp ``mjx.Data``."""
+    rgb, depth, _ = mjx.render(model, data, context)
+    rgb = mjx.get_rgb(context, camera_id, rgb)
+    # get_depth divides by a scale and clips to [0, 1]: scale by the far plane, then undo it
+    return rgb, mjx.get_depth(context, camera_id, depth, far) * far

@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from mjxrl import physics
 from mjxrl.raycast import HIT, dot3, hit_polytope, local_normal
 from mjxrl.scene import (  # noqa: F401 - the scene API is part of render's
     BACKENDS, INF, PRECISION, Appearance, Frame, G, Group, Poses, Scene, camera_id, make_scene, mesh_proxy_planes,
@@ -205,41 +206,15 @@ def poses(scene: Scene, data: Any) -> Poses:
 
     ``mjx.Data`` (``jax``/``warp``) carries them, current after ``mjxrl.physics.step``;
     native data carries only what its env asked for, so they are recomputed from
-    ``qpos`` and the mocap poses with MJX's kinematics (cheap next to the rays).
+    ``qpos`` and the mocap poses (:func:`mjxrl.physics.kinematics`; cheap next to the rays).
     """
     cam = scene.camera_id
     try:
         gx, gm, cx, cm = data.geom_xpos, data.geom_xmat, data.cam_xpos, data.cam_xmat
     except AttributeError:
-        from mujoco import mjx
-
-        if scene.mj_model.nq == 0:  # a static scene (MJX cannot scan a model without dofs): host poses
-            d = mujoco.MjData(scene.mj_model)
-            mujoco.mj_forward(scene.mj_model, d)
-            gx, gm, cx, cm = (jnp.asarray(x, jnp.float32) for x in (d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat))
-            return Poses(gx, gm.reshape(-1, 3, 3), cx[cam], cm.reshape(-1, 3, 3)[cam])
-        m = _mjx_model(scene)
-        d = mjx.make_data(m).replace(qpos=data.qpos)
-        if scene.mj_model.nmocap:
-            d = d.replace(mocap_pos=data.mocap_pos, mocap_quat=data.mocap_quat)
-        d = mjx.kinematics(m, d)
-        d = mjx.com_pos(m, d)
-        d = mjx.camlight(m, d)
-        gx, gm, cx, cm = d.geom_xpos, d.geom_xmat, d.cam_xpos, d.cam_xmat
+        mocap = (data.mocap_pos, data.mocap_quat) if scene.mj_model.nmocap else (None, None)
+        gx, gm, cx, cm = physics.kinematics(scene.mj_model, data.qpos, *mocap)
     return Poses(gx, gm.reshape(-1, 3, 3), cx[cam], cm.reshape(-1, 3, 3)[cam])
-
-
-_MJX_MODELS: dict[int, Any] = {}
-
-
-def _mjx_model(scene: Scene):
-    key = id(scene.mj_model)
-    if key not in _MJX_MODELS:
-        from mujoco import mjx
-
-        with jax.ensure_compile_time_eval():  # may be first called while tracing: keep the model concrete
-            _MJX_MODELS[key] = (scene.mj_model, mjx.put_model(scene.mj_model))
-    return _MJX_MODELS[key][1]
 
 
 def render_data(scene: Scene, data: Any, appearance: Appearance | None = None) -> Frame:
@@ -333,21 +308,11 @@ class WarpRenderer:
         if not warp_available():
             raise ValueError("the warp render backend needs MJX-Warp: pip install warp-lang "
                              "(or use the JAX ray caster, backend='jax', which runs on every device)")
-        from mujoco import mjx
-
         self.camera_id = camera_id(mj_model, camera)
         self.far = float(mj_model.vis.map.zfar * mj_model.stat.extent)
-        self.model = mjx.put_model(mj_model, impl="warp")
-        active = [i == self.camera_id for i in range(mj_model.ncam)]
-        self.context = mjx.create_render_context(mj_model, num_worlds, cam_res=(width, height), render_rgb=True,
-                                                 render_depth=True, cam_active=active)
+        self.model, self.context = physics.warp_render_context(mj_model, num_worlds, width, height, self.camera_id)
 
     def __call__(self, data: Any) -> tuple[jax.Array, jax.Array]:
         """uint8 RGB [B, H, W, 3] and depth [B, H, W] of a batch of ``mjx.Data``."""
-        from mujoco import mjx
-
-        rgb, depth, _ = mjx.render(self.model, data, self.context)
-        rgb = mjx.get_rgb(self.context, self.camera_id, rgb)
-        # get_depth divides by a scale and clips to [0, 1]: scale by the far plane, then undo it
-        depth = mjx.get_depth(self.context, self.camera_id, depth, self.far) * self.far
+        rgb, depth = physics.warp_render(self.model, self.context, data, self.camera_id, self.far)
         return jnp.round(rgb * 255).astype(jnp.uint8), depth[..., 0]

@@ -1,7 +1,7 @@
 """The JAX ray caster (mjxrl.render) against MuJoCo's own OpenGL renderer, and the pixel wrapper.
 
 Reference frames come from ``mujoco.Renderer`` through Mesa's EGL in a subprocess
-(:mod:`mjxrl.render_reference`). Depth tolerance: MuJoCo draws capsules, spheres and
+(``tests/render_oracle.py``). Depth tolerance: MuJoCo draws capsules, spheres and
 cylinders as polygons (``vis.quality.numslices`` 28 around the axis), whose faces lie
 up to r (1 - cos(pi / 28)) = 0.6 % of the radius inside the true surface: <= 0.3 mm for
 the cheetah's 4.6 cm capsules and 0.2 mm for the tabletop's primitives; the 24-bit depth
@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from mjxrl import core, render, wrappers
-from mjxrl.render_reference import reference_frames, tabletop_model
+from render_oracle import reference_frames, tabletop_model
 
 H = W = 64
 

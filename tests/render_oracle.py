@@ -1,12 +1,13 @@
 """MuJoCo's own OpenGL renderer (``mujoco.Renderer``) as the reference for :mod:`mjxrl.render`.
 
-Used by the correctness tests and ``benchmarks.render_throughput``. Runs in a subprocess
+Used by the correctness tests (tests/test_render.py) and the rendering benchmarks (through
+``benchmarks.common.oracle_module``). Runs in a subprocess
 because MuJoCo picks its GL backend (``MUJOCO_GL``) when it is first imported, and the
 test process imports it without one. The client writes the model to an ``.mjb`` and the
 states to an ``.npz``; the server renders RGB, depth and segmentation from the named
 camera with sites hidden (the ray caster renders geoms only) and writes them back.
 
-    python -m mjxrl.render_reference IN.npz OUT.npz
+    python tests/render_oracle.py IN.npz OUT.npz
 """
 
 from __future__ import annotations
@@ -44,8 +45,8 @@ def reference_frames(mj_model, camera: str, height: int, width: int, qpos: np.nd
                                hidden=list(hidden_geoms)))
         np.savez(src, qpos=qpos, meta=np.array(meta), **extra)
         env = dict(os.environ, MUJOCO_GL=gl, PYOPENGL_PLATFORM=gl, JAX_PLATFORMS="cpu")
-        # cwd: a folder without the source tree, so that -m finds the installed package
-        res = subprocess.run([sys.executable, "-m", "mjxrl.render_reference", src, dst], env=env, cwd=tmp,
+        # the server needs only MuJoCo and NumPy; cwd: a folder of its own
+        res = subprocess.run([sys.executable, os.path.abspath(__file__), src, dst], env=env, cwd=tmp,
                              capture_output=True, text=True, timeout=timeout)
         if res.returncode:  # also: no GL context on this machine
             raise RuntimeError(f"native renderer failed (MUJOCO_GL={gl}):\n{res.stderr[-3000:]}")
