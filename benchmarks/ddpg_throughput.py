@@ -41,6 +41,18 @@ from mjxrl.algos.latent import models, trajopt
 ACTION_SIZE = 6
 
 
+def _print(r: dict[str, Any]) -> None:
+    if r["kind"] == "update":
+        print(f"update  obs {r['obs_size']:>3}  batch {r['batch']}  "
+              f"ours {r['ours_grad_steps_per_s']:>8,.0f} grad steps/s  "
+              f"bare {r['reference_grad_steps_per_s']:>8,.0f}  ({r['ratio']:.2f}x)", flush=True)
+    else:
+        print(f"explore {r['num_envs']:>4} envs  H {r['horizon']:>2}  trajopt {r['trajopt_ms']:>8.1f} ms  "
+              f"actor+OU {r['reference_ou_ms']:>6.2f} ms  ({r['ratio']:,.0f}x)  "
+              f"{r['trajopt_actions_per_s']:,.0f} actions/s  line search <= {r['linesearch_steps']}  "
+              f"plan batch {r['plan_batch']}  f_Q gain {r['mean_objective_gain']:.3f}", flush=True)
+
+
 def _time(fn, *args) -> float:
     """Median wall time of ``fn(*args)`` over 5 calls after a warm-up."""
     return _median_time(fn, *args, repeats=5)
@@ -143,19 +155,6 @@ def explore_row(num_envs: int, horizon: int, iterations: int = 20, linesearch_st
             "ratio": float(np.median(np.asarray(rounds["trajopt"]) / np.asarray(rounds["ou"]))),
             "trajopt_actions_per_s": num_envs / t_opt, "mean_objective_gain": gain,
             "reference": "actor + Ornstein-Uhlenbeck noise on the same batch", "times_per_round_s": rounds}
-
-
-def _print(r: dict[str, Any]) -> None:
-    if r["kind"] == "update":
-        print(f"update  obs {r['obs_size']:>3}  batch {r['batch']}  "
-              f"ours {r['ours_grad_steps_per_s']:>8,.0f} grad steps/s  "
-              f"bare {r['reference_grad_steps_per_s']:>8,.0f}  ({r['ratio']:.2f}x)", flush=True)
-    else:
-        print(f"explore {r['num_envs']:>4} envs  H {r['horizon']:>2}  trajopt {r['trajopt_ms']:>8.1f} ms  "
-              f"actor+OU {r['reference_ou_ms']:>6.2f} ms  ({r['ratio']:,.0f}x)  "
-              f"{r['trajopt_actions_per_s']:,.0f} actions/s  line search <= {r['linesearch_steps']}  "
-              f"plan batch {r['plan_batch']}  f_Q gain {r['mean_objective_gain']:.3f}",
-              flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:

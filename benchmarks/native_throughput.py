@@ -182,8 +182,7 @@ def _print_row(r: dict[str, Any]) -> None:
     print(f"{r['env_id']:>18} {r['num_envs']:>6} {r['threads']:>4} {r['ours_steps_per_s']:>11,.0f} "
           f"{r['reference_steps_per_s']:>11,.0f} {r['ratio']:>6.2f}x {r['persistent_vs_reference']:>8.2f}x "
           f"{r['reference_vel_vs_reference']:>8.2f}x {r['reference_vel_steps_per_s']:>11,.0f} "
-          f"{r['ratio_vs_reference_vel']:>6.2f}x {jax_cols}",
-          flush=True)
+          f"{r['ratio_vs_reference_vel']:>6.2f}x {jax_cols}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -27,6 +27,12 @@ from benchmarks.common import Results, add_env_set_argument, device_name, output
 import mjxrl
 
 
+def _print(r: dict[str, Any]) -> None:
+    rates = "".join(f"{r[k]:>10,.0f}" if k in r else f"{'-':>10}" for k in ("native_steps_per_s", "mjx_steps_per_s"))
+    print(f"{r['iterations']:>4}/{r['ls_iterations']:<3}{':' + r['solver_loop']:<7} {r['median_dev']:>11.2e} "
+          f"{r['max_dev']:>9.2e} {str(r['finite']):>7} {rates}", flush=True)
+
+
 def trajectory(env, keys, actions) -> tuple[np.ndarray, float]:
     """qpos per step (T, K, nq) of a jitted reset + scan, and the steady step rate."""
 
@@ -45,12 +51,6 @@ def _setting(text: str) -> tuple[int, int, str]:
     pair, _, loop = text.partition(":")
     it, ls = (int(x) for x in pair.split("/"))
     return it, ls, loop or "while"
-
-
-def _print(r: dict[str, Any]) -> None:
-    rates = "".join(f"{r[k]:>10,.0f}" if k in r else f"{'-':>10}" for k in ("native_steps_per_s", "mjx_steps_per_s"))
-    print(f"{r['iterations']:>4}/{r['ls_iterations']:<3}{':' + r['solver_loop']:<7} {r['median_dev']:>11.2e} "
-          f"{r['max_dev']:>9.2e} {str(r['finite']):>7} {rates}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> None:

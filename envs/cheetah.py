@@ -117,14 +117,7 @@ class CheetahRun(core.Env):
             spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
         mj_model = spec.compile()
         self.physics = physics.load(mj_model, n_substeps=1, **config.physics_options(), fields=("sensordata",))
-        limited = mj_model.jnt_limited.astype(bool)
-        self._limited = jnp.asarray(limited)
-        self._lower = jnp.asarray(mj_model.jnt_range[:, 0])
-        self._upper = jnp.asarray(mj_model.jnt_range[:, 1])
-
-    @property
-    def action_size(self) -> int:
-        return self.physics.mj_model.nu
+        self._joints = dm_suite.JointRanges.of(mj_model)
 
     def _obs(self, data) -> core.Obs:
         return {"state": jnp.concatenate([data.qpos[1:], data.qvel])}
@@ -137,9 +130,7 @@ class CheetahRun(core.Env):
 
     def _reset(self, key: jax.Array) -> core.EnvState:
         key, sub = jax.random.split(key)
-        sample = jax.random.uniform(sub, self._lower.shape, minval=self._lower, maxval=self._upper)
-        qpos = jnp.where(self._limited, sample, 0.0)
-        data = physics.reset_data(self.physics, qpos)
+        data = physics.reset_data(self.physics, self._joints.sample(sub))
         zero = jnp.zeros(self.action_size)
 
         def settle(d, _):

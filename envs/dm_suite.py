@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import pathlib
 
+import jax
+import jax.numpy as jnp
 import mujoco
 
 
@@ -26,6 +29,27 @@ def set_solver(spec: mujoco.MjSpec, iterations: int, ls_iterations: int) -> None
     """Solver iteration limits (they dominate MJX step time)."""
     spec.option.iterations = iterations
     spec.option.ls_iterations = ls_iterations
+
+
+@dataclasses.dataclass(frozen=True)
+class JointRanges:
+    """Each joint's limits, for start poses drawn inside them (the suite's tasks start so); the
+    models it serves have one qpos entry per joint (hinges and slides)."""
+
+    limited: jax.Array  # bool [njnt]
+    lower: jax.Array
+    upper: jax.Array
+
+    @classmethod
+    def of(cls, mj_model: mujoco.MjModel) -> "JointRanges":
+        """The ranges of ``mj_model``'s joints."""
+        r = mj_model.jnt_range
+        return cls(jnp.asarray(mj_model.jnt_limited.astype(bool)), jnp.asarray(r[:, 0]), jnp.asarray(r[:, 1]))
+
+    def sample(self, key: jax.Array) -> jax.Array:
+        """A pose uniform within each limited joint's range, 0 for an unlimited joint."""
+        return jnp.where(self.limited, jax.random.uniform(key, self.lower.shape, minval=self.lower, maxval=self.upper),
+                         0.0)
 
 
 def limit_contacts(spec: mujoco.MjSpec, max_contact_points: int, max_geom_pairs: int) -> None:

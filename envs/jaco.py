@@ -524,10 +524,6 @@ class JacoEnv(core.Env):
         if self.scene is not None:
             self._block_render = np.array([list(self.scene.geom_ids).index(g) for g in self._block_geoms])
 
-    @property
-    def action_size(self) -> int:
-        return self.physics.mj_model.nu
-
     # -- observation and stages ------------------------------------------------------
 
     def blocks(self, data) -> tuple[jax.Array, jax.Array, jax.Array]:

@@ -41,12 +41,7 @@ class PointMassEasy(core.Env):
         self._target = mj_model.geom("target").id
         self._mass = mj_model.geom("pointmass").id
         self._target_size = float(mj_model.geom_size[self._target, 0])
-        self._lower = jnp.asarray(mj_model.jnt_range[:, 0])
-        self._upper = jnp.asarray(mj_model.jnt_range[:, 1])
-
-    @property
-    def action_size(self) -> int:
-        return self.physics.mj_model.nu
+        self._joints = dm_suite.JointRanges.of(mj_model)  # both slides limited: uniform over the arena
 
     def _obs(self, data) -> core.Obs:
         return {"state": jnp.concatenate([data.qpos, data.qvel])}
@@ -60,8 +55,7 @@ class PointMassEasy(core.Env):
 
     def _reset(self, key: jax.Array) -> core.EnvState:
         key, sub = jax.random.split(key)
-        qpos = jax.random.uniform(sub, self._lower.shape, minval=self._lower, maxval=self._upper)
-        return self.from_data(physics.reset_data(self.physics, qpos), key)
+        return self.from_data(physics.reset_data(self.physics, self._joints.sample(sub)), key)
 
     def from_data(self, data, key: jax.Array) -> core.EnvState:
         """An episode start at a given physics state (exact resets, parity tests)."""

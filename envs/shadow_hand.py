@@ -226,10 +226,6 @@ class HandReachEnv(goal_lib.GoalEnv):
         self.initial_goal = jnp.asarray(initial_goal, jnp.float32)
         self.palm_xpos = jnp.asarray(palm_xpos, jnp.float32)
 
-    @property
-    def action_size(self) -> int:
-        return 20
-
     # -- observation ----------------------------------------------------------------
 
     def achieved_goal(self, data) -> jax.Array:

@@ -150,9 +150,10 @@ class Env(abc.ABC):
     physics: physics.Physics
 
     @property
-    @abc.abstractmethod
     def action_size(self) -> int:
-        """Length of the action vector (actions live in [-1, 1])."""
+        """Length of the action vector (actions live in [-1, 1]): one per actuator unless an env maps
+        its actions onto the model otherwise (mocap targets, coupled actuators, ...)."""
+        return self.physics.mj_model.nu
 
     @property
     def episode_length(self) -> int:

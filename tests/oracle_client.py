@@ -119,7 +119,7 @@ def ensure_oracle_python() -> str:
     return str(_venv_python(CACHED_VENV))
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def oracle_python() -> str:
     """The oracle venv's python: ``$MJXRL_ORACLE_PYTHON``, else the cached venv (made
     on first use). Fails, never skips, when it cannot be had."""
@@ -152,7 +152,7 @@ def oracle_python() -> str:
     return python
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def oracle(oracle_python):
     o = Oracle(oracle_python)
     yield o

@@ -39,7 +39,7 @@ def _learn(ppo_over, steps, seeds):
     # start to learn there), so the MLP case runs three seeds vmapped and asserts on them
     # together (measured returns: benchmarks/notes/main_job.md); the LSTM case on seed 0
     [({}, 700_000, 3), ({"recurrent": True, "lstm_size": 32}, 1_200_000, 1),
-     # slow: the pre-session-8 GAE timing, no longer the default; CI covers its update through
+     # slow: the once-per-update GAE timing, no longer the default; CI covers its update through
      # tests/test_gae.py (equal to the minibatch timing on the first step, different after)
      pytest.param({"advantages": "batch"}, 1_200_000, 1, marks=pytest.mark.slow),
      # slow: bfloat16 matmuls are emulated on a CPU; CI covers the dtype through
