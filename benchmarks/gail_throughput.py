@@ -71,8 +71,12 @@ def train_row(variant: str, num_envs: int, unroll: int, impl: str, chunks: int,
     sets = sets or {"train": {}, "learner": {}, "env": {}}
     algo, learner, env = row_config(variant, num_envs, unroll, sets["learner"])
     env = {**sets["env"], **env}
+    # a device call that runs out of time shows which row and which phase held it
+    print(f"{variant}: building, compiling and timing {chunks + 1} chunks of {num_envs} x {unroll} steps ...",
+          flush=True)
     res = ours_ppo_rate(num_envs, learner, chunks=chunks, impl=impl, env_over=env,
-                        train_over={"eval_envs": 1, **sets["train"], "algo": algo}, env_id=ENV_ID)
+                        train_over={"eval_envs": 1, **sets["train"], "algo": algo}, env_id=ENV_ID,
+                        log=lambda line: print(line, flush=True))
     return {"kind": "train", "variant": variant, "algo": algo, "num_envs": num_envs, "unroll": unroll, "impl": impl,
             "learner_config": as_dict(learner), "set": {k: v for k, v in sets.items() if v}, "env_overrides": env,
             **res}
@@ -80,6 +84,7 @@ def train_row(variant: str, num_envs: int, unroll: int, impl: str, chunks: int,
 
 def rollout_row(num_envs: int, steps: int, impl: str, env_over: dict[str, Any] | None = None) -> dict[str, Any]:
     """Pixel env steps/s with random actions (best of two timed runs after the warm-up)."""
+    print(f"ppo_pixels_rollout: compiling and timing {num_envs} x {steps} steps ...", flush=True)
     run, compile_s = raw_step_runner(num_envs, steps, impl, env_id=ENV_ID,
                                      env_over={**(env_over or {}), "pixels": True})
     return {"kind": "rollout", "variant": "ppo_pixels_rollout", "num_envs": num_envs, "steps": steps, "impl": impl,

@@ -27,7 +27,7 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from typing import Any
+from typing import Any, Callable
 
 import jax
 
@@ -103,13 +103,18 @@ def compiled_chunk(num_envs: int, ppo_cfg: PPOConfig | dict[str, Any], iteration
 
 def ours_ppo_rate(num_envs: int, ppo_cfg: PPOConfig | dict[str, Any], chunks: int = 3, iterations_per_chunk: int = 1,
                   impl: str = "jax", env_over: dict[str, Any] | None = None,
-                  train_over: dict[str, Any] | None = None, env_id: str = "CheetahRun") -> dict[str, float]:
-    """Steady-state env steps/s of mjxrl's training loop and time to the first update."""
+                  train_over: dict[str, Any] | None = None, env_id: str = "CheetahRun",
+                  log: Callable[[str], None] | None = None) -> dict[str, float]:
+    """Steady-state env steps/s of mjxrl's training loop and time to the first update
+    (``log``: called with each phase's time, e.g. ``print`` where a run may be cut short)."""
+    log = log or (lambda _: None)
     t_start = time.perf_counter()
     setup, state, chunk, compile_s = compiled_chunk(num_envs, ppo_cfg, iterations_per_chunk, impl, env_over, train_over,
                                                     env_id)
+    log(f"  built and compiled in {time.perf_counter() - t_start:.0f} s (compile {compile_s:.0f} s)")
     state, m = block(chunk(state))
     first_update_s = time.perf_counter() - t_start
+    log(f"  first chunk done {first_update_s:.0f} s after the start")
     t = time.perf_counter()
     for _ in range(chunks):
         state, m = block(chunk(state))
