@@ -80,20 +80,28 @@ def write_json(folder: pathlib.Path, name: str, payload: dict[str, Any]) -> path
 def plot_curves(path: pathlib.Path, title: str, runs: dict[str, Any], xlabel: str = "collected samples",
                 ylabel: str = "success rate", ylim: tuple[float, float] | None = (0, 1)) -> None:
     """Mean vs steps with a 95% CI band per variant (``runs[name]``: ``samples``, ``mean``, ``ci95``)."""
+    plot_panels(path, [(title, runs)], xlabel, ylabel, ylim)
+
+
+def plot_panels(path: pathlib.Path, panels: list[tuple[str, dict[str, Any]]], xlabel: str, ylabel: str,
+                ylim: tuple[float, float] | None = None) -> None:
+    """:func:`plot_curves`' curves for several (title, runs) panels side by side, sharing the y axis, in one PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    for name, r in runs.items():
-        x, m, c = np.asarray(r["samples"]), np.asarray(r["mean"]), np.asarray(r["ci95"])
-        ax.plot(x, m, label=name)
-        ax.fill_between(x, m - c, m + c, alpha=0.2)
-    ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
-    if ylim is not None:
-        ax.set_ylim(*ylim)
-    ax.legend(fontsize=7)
+    fig, axes = plt.subplots(1, len(panels), figsize=(0.5 + 4.5 * len(panels), 3.5), sharey=True, squeeze=False)
+    for ax, (title, runs) in zip(axes[0], panels):
+        for name, r in runs.items():
+            x, m, c = (np.asarray(r[k], float) for k in ("samples", "mean", "ci95"))
+            ax.plot(x, m, label=name)
+            ax.fill_between(x, m - c, m + c, alpha=0.2)
+        ax.set(xlabel=xlabel, title=title)
+        if ylim is not None:
+            ax.set_ylim(*ylim)
+    axes[0][0].set_ylabel(ylabel)
+    axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     files.write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=120), binary=True)
     plt.close(fig)

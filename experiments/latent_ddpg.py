@@ -294,25 +294,8 @@ def run_variants(exp: str, budget: Budget, out: pathlib.Path, runs: pathlib.Path
 
 def _plot(path: pathlib.Path, title: str, results: dict[str, Any]) -> None:
     """Exploit and explore curves side by side (one PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from mjxrl import files
-
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5), sharey=True)
-    for ax, kind in zip(axes, ("exploit", "explore")):
-        for name, r in results.items():
-            x, m, c = (np.asarray(r[kind][k], float) for k in ("samples", "mean", "ci95"))
-            ax.plot(x, m, label=name)
-            ax.fill_between(x, m - c, m + c, alpha=0.2)
-        ax.set(xlabel="env steps per seed", title=f"{title}: {kind}")
-    axes[0].set_ylabel("episode return")
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    files.write_atomic(path, lambda f: fig.savefig(f, format="png", dpi=120), binary=True)
-    plt.close(fig)
+    common.plot_panels(path, [(f"{title}: {kind}", {name: r[kind] for name, r in results.items()})
+                              for kind in ("exploit", "explore")], "env steps per seed", "episode return")
 
 
 def _table(exp: str, task: str, runs: dict[str, Any]) -> None:
