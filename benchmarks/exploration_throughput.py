@@ -31,7 +31,7 @@ from benchmarks.common import add_output_arguments, add_set_arguments, median_ti
 from mjxrl import config as config_lib
 from mjxrl import loops
 from mjxrl.algos import exploration as ae
-from mjxrl.algos.exploration.program import inverse_model  # the package re-exports `program`, the function
+from mjxrl.algos.exploration.training import inverse_model
 from mjxrl.algos import inverse_dynamics as idm
 
 def stepped_episode_losses(state, config, states, actions, params=None):

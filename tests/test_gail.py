@@ -283,7 +283,7 @@ def test_demonstrations_of_a_pixel_env_come_from_its_state_twin():
     """GAIL's demos never need frames (D reads ``object``, the curriculum physical states), so a
     pixel env's are collected without rendering, with every other setting the same."""
     from mjxrl import core
-    from mjxrl.algos.gail.program import demo_env
+    from mjxrl.algos.gail.training import demo_env
 
     env = core.make("JacoLift", pixels=True, block_mass=0.12)
     twin = demo_env(env)

@@ -7,7 +7,7 @@
 from mjxrl.algos.ddpg.config import DDPGConfig
 from mjxrl.algos.ddpg.learner import DDPGState, make, polyak
 from mjxrl.algos.ddpg.noise import ou_coefficients, ou_step, stationary_std
-from mjxrl.algos.ddpg.program import demo_transitions, load_demos, program
+from mjxrl.algos.ddpg.training import demo_transitions, load_demos, program
 
 __all__ = ["DDPGConfig", "DDPGState", "demo_transitions", "load_demos", "make", "ou_coefficients", "ou_step", "polyak",
            "program", "stationary_std"]

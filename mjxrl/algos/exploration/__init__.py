@@ -29,7 +29,7 @@ a warm-up the whole collector (curiosity's ICM too) waits.
 """
 
 from mjxrl.algos.exploration.config import ALIASES, METHODS, STATE_KEY, ExplorationConfig, default_agent
-from mjxrl.algos.exploration.program import adversarial_reward, program, stabilise
+from mjxrl.algos.exploration.training import adversarial_reward, program, stabilise
 
 __all__ = ["ALIASES", "METHODS", "STATE_KEY", "ExplorationConfig", "adversarial_reward", "default_agent", "program",
            "stabilise"]

@@ -1,7 +1,7 @@
 """Data collectors of adversarial active exploration and its baselines, as learners.
 
 Each is a :class:`~mjxrl.learner.Learner` that acts (the agent rewarded by the inverse
-model is PPO itself, composed in :mod:`mjxrl.algos.exploration.program`):
+model is PPO itself, composed in :mod:`mjxrl.algos.exploration.training`):
 
 * :func:`uniform`: uniform random actions in [-1, 1]; learns nothing.
 * :func:`parameter_noise`: adaptive parameter-space noise (Plappert et al. 2018) on a

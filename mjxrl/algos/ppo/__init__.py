@@ -7,6 +7,6 @@
 from mjxrl.algos.ppo.config import PPOConfig
 from mjxrl.algos.ppo.learner import ActOutput, PPOState, learning_rate, make, optimizer
 from mjxrl.algos.ppo.losses import UpdateData, gae
-from mjxrl.algos.ppo.program import program
+from mjxrl.algos.ppo.training import program
 
 __all__ = ["ActOutput", "PPOConfig", "PPOState", "UpdateData", "gae", "learning_rate", "make", "optimizer", "program"]

@@ -20,7 +20,7 @@ from mjxrl import core, demos as demos_lib, learner as learner_lib, wrappers
 from mjxrl import program as program_lib
 from mjxrl.algos.gail import discriminator as disc_lib
 from mjxrl.algos.gail.config import GAILConfig
-from mjxrl.algos.ppo.program import composed
+from mjxrl.algos.ppo.training import composed
 
 
 def hybrid_reward(config: GAILConfig) -> Callable[[Any, Any], jax.Array]:
