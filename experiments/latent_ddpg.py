@@ -200,9 +200,11 @@ def run_config(exp: str, learner: dict[str, Any], budget: Budget, encoder: pathl
     task = task_of(exp)
     if exp == "state":
         steps = budget.state_steps
+        # chunks of 125 iterations (1,000 env steps per seed at 8 envs), so that progress shows often; evaluations
+        # and checkpoints every 40 chunks (every 40,000 env steps per seed)
         train = {"env_id": task, "algo": "ddpg", "num_envs": budget.state_envs, "num_seeds": budget.seeds,
-                 "total_steps": steps, "eval_every_chunks": 5, "eval_at_start": True, "eval_envs": budget.eval_envs,
-                 "checkpoint_every_chunks": 5, "devices": devices}
+                 "total_steps": steps, "iterations_per_chunk": 125, "eval_every_chunks": 40, "eval_at_start": True,
+                 "eval_envs": budget.eval_envs, "checkpoint_every_chunks": 40, "devices": devices}
         ddpg = {"batch_size": budget.batch_size, "warmup_steps": 10_000, "buffer_size": steps, "unroll_length": 1,
                 "grad_steps": max(1, round(budget.state_envs * budget.state_updates_per_step))}
         return loops.make_config(train, {**ddpg, **learner})
