@@ -10,7 +10,8 @@ reproduce its result file; results go to ``<results>/<device-tag>/<benchmark>[-<
     python -m benchmarks cpu --dry-run                   # print the commands only
 
 On the GPU machine a suite is one device call (build the carry first, see benchmarks/prepare_gpu_carry.sh):
-``bash benchmarks/device.sh gpu-train`` with carry ``[".whl", ".whl_extra"]``; results come back packed in ``$OUT/results.tgz``.
+``bash benchmarks/device.sh gpu-train`` with carry ``[".whl", ".whl_extra"]``; results come back packed in
+``$OUT/results.tgz``.
 """
 
 from __future__ import annotations
