@@ -162,7 +162,7 @@ SUITES: dict[str, Suite] = {
     )),
     "gpu-ddpg": Suite("DDPG update rates and trajectory-optimisation latency, then the state-DDPG run", "gpu", (
         _b("ddpg_throughput", "--envs", "25,256,1024", "--horizons", "1,10", "--linesearch-steps", "8",
-           "--plan-batches", "0", timeout=170, takes_set=False),
+           "--plan-batches", "0", "--plan-unroll", "0,1", timeout=300, takes_set=False),
         _x("latent_ddpg", "state", "--seeds", "5", "--runs", "/tmp/latent_ddpg_runs", timeout=380, takes_set=False,
            out_folder="latent_ddpg"),
     )),

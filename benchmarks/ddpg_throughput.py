@@ -11,9 +11,10 @@ Rows (``kind``):
   through the latent dynamics, 20 L-BFGS iterations on f_Q, first action;
   ``mjxrl.algos.latent.trajopt.explore`` vmapped) against the actor plus Ornstein-Uhlenbeck
   noise on the same batch (DDPG's default exploration): ``ratio`` = trajopt / OU latency; at
-  two line-search bounds and two plan batchings (one vmap over all envs, or one env at a time
-  through ``lax.map``), with the mean f_Q gain over the actor's plan (random networks of the
-  paper's sizes: the cost, not the benefit, is what this row measures).
+  two line-search bounds, two plan batchings (one vmap over all envs, or one env at a time
+  through ``lax.map``) and the plan's H steps as a loop or written out (``plan_unroll``), with
+  the mean f_Q gain over the actor's plan (random networks of the paper's sizes: the cost, not
+  the benefit, is what this row measures).
 
     python -m benchmarks.ddpg_throughput
     python -m benchmarks.ddpg_throughput --set ddpg.batch_size=512 --variant batch512  # update rows' config
@@ -50,7 +51,8 @@ def _print(r: dict[str, Any]) -> None:
         print(f"explore {r['num_envs']:>4} envs  H {r['horizon']:>2}  trajopt {r['trajopt_ms']:>8.1f} ms  "
               f"actor+OU {r['reference_ou_ms']:>6.2f} ms  ({r['ratio']:,.0f}x)  "
               f"{r['trajopt_actions_per_s']:,.0f} actions/s  line search <= {r['linesearch_steps']}  "
-              f"plan batch {r['plan_batch']}  f_Q gain {r['mean_objective_gain']:.3f}", flush=True)
+              f"plan batch {r['plan_batch']}  {'unrolled' if r.get('plan_unroll') else 'loop'}  "
+              f"f_Q gain {r['mean_objective_gain']:.3f}", flush=True)
 
 
 def _time(fn, *args) -> float:
@@ -118,7 +120,7 @@ def update_row(obs_size: int, grad_steps: int, batch: int, overrides: dict[str, 
 
 
 def explore_row(num_envs: int, horizon: int, iterations: int = 20, linesearch_steps: int = 8,
-                plan_batch: int = 0) -> dict[str, Any]:
+                plan_batch: int = 0, unrolled: bool = False) -> dict[str, Any]:
     k = jax.random.split(jax.random.PRNGKey(0), 4)
     latent = 3 * models.LATENT_SIZE
     actor_net, critic_net = nets.MLP((400, 300), ACTION_SIZE, "relu"), nets.MLP((400, 300), 1, "relu")
@@ -133,7 +135,7 @@ def explore_row(num_envs: int, horizon: int, iterations: int = 20, linesearch_st
         return trajopt.explore(lambda s: jnp.tanh(actor_net.apply(pa, s)),
                                lambda s, a: critic_net.apply(pc, jnp.concatenate([s, a]))[0],
                                lambda s, a: models.predict(dyn, pd, s, a), z, horizon, "q", iterations=iterations,
-                               linesearch_steps=linesearch_steps)
+                               linesearch_steps=linesearch_steps, unrolled=unrolled)
 
     # the networks are arguments, as the learner's state is (closed-over constants run slower on XLA:CPU)
     explore_fn = jax.jit(lambda p, zs: jax.lax.map(lambda z: plan(p, z), zs, batch_size=plan_batch or num_envs))
@@ -150,7 +152,7 @@ def explore_row(num_envs: int, horizon: int, iterations: int = 20, linesearch_st
     info = explore(zs)[1]
     gain = float(jnp.mean(info["objective_end"] - info["objective_start"]))
     return {"kind": "explore", "num_envs": num_envs, "horizon": horizon, "lbfgs_iterations": iterations,
-            "linesearch_steps": linesearch_steps, "plan_batch": plan_batch or num_envs,
+            "linesearch_steps": linesearch_steps, "plan_batch": plan_batch or num_envs, "plan_unroll": unrolled,
             "latent_size": latent, "trajopt_ms": 1e3 * t_opt, "reference_ou_ms": 1e3 * t_ou,
             "ratio": float(np.median(np.asarray(rounds["trajopt"]) / np.asarray(rounds["ou"]))),
             "trajopt_actions_per_s": num_envs / t_opt, "mean_objective_gain": gain,
@@ -166,6 +168,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--horizons", default="1,5,10", help="planning horizons of the exploration rows")
     p.add_argument("--linesearch-steps", default="8,20", help="line-search bounds of the exploration rows (optax: 20)")
     p.add_argument("--plan-batches", default="0,1", help="envs planned per vmap (0: all) in the exploration rows")
+    p.add_argument("--plan-unroll", default="0,1",
+                   help="exploration rows with the plan's steps as a loop (0) and written out (1), side by side")
     add_set_arguments(p, "ddpg", sections=("learner",))
     args = p.parse_args(argv)
     args.out = output_path(args, "ddpg_throughput")
@@ -181,7 +185,8 @@ def main(argv: list[str] | None = None) -> None:
         for h in [int(x) for x in args.horizons.split(",") if x]:
             for ls in [int(x) for x in args.linesearch_steps.split(",") if x]:
                 for b in [int(x) for x in args.plan_batches.split(",") if x]:
-                    add(explore_row(n, h, linesearch_steps=ls, plan_batch=b))
+                    for u in [bool(int(x)) for x in args.plan_unroll.split(",") if x]:
+                        add(explore_row(n, h, linesearch_steps=ls, plan_batch=b, unrolled=u))
     results.close()
 
 

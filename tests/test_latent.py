@@ -131,6 +131,32 @@ def test_exploration_improves_the_q_objective_over_the_actors_plan():
         trajopt.objective("v", critic, None, dynamics, zs[0], jnp.zeros((3, 2)))
 
 
+def test_an_unrolled_plan_searches_as_the_looped_one():
+    """``unrolled=True`` (the plan's steps written out, a GPU's speed option) is the same
+    computation: the same first actions and objective values from the same states, to float32
+    rounding."""
+    k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(3), 4)
+    critic_net, actor_net = nets.MLP((32, 32), 1, "relu"), nets.MLP((32,), 2, "relu")
+    dyn = models.Dynamics(latent_size=4, hidden=(32, 32))
+    pc, pa = critic_net.init(k1, jnp.zeros((1, 6))), actor_net.init(k2, jnp.zeros((1, 4)))
+    pd = dyn.init(k3, jnp.zeros((1, 4)), jnp.zeros((1, 2)))
+    critic = lambda z, a: critic_net.apply(pc, jnp.concatenate([z, a]))[0]  # noqa: E731
+    actor = lambda z: jnp.tanh(actor_net.apply(pa, z))  # noqa: E731
+    dynamics = lambda z, a: models.predict(dyn, pd, z, a)  # noqa: E731
+    zs = jax.random.normal(k4, (4, 4))
+    plan = lambda unrolled: jax.jit(jax.vmap(lambda z: trajopt.explore(  # noqa: E731
+        actor, critic, dynamics, z, 4, "q", iterations=5, unrolled=unrolled)))(zs)
+    (a_loop, i_loop), (a_flat, i_flat) = plan(False), plan(True)
+    np.testing.assert_allclose(np.asarray(a_flat), np.asarray(a_loop), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(i_flat["objective_end"]), np.asarray(i_loop["objective_end"]), rtol=1e-4,
+                               atol=1e-5)
+    assert np.all(np.asarray(i_loop["objective_end"] - i_loop["objective_start"]) >= 0)
+    # and it is written out: the objective's gradient compiles with no loop left (the looped one has two)
+    grad = lambda unrolled: jax.jit(jax.grad(lambda acts: trajopt.objective(  # noqa: E731
+        "q", critic, None, dynamics, zs[0], acts, unrolled))).lower(jnp.zeros((5, 2))).compile().as_text()
+    assert " while(" in grad(False) and " while(" not in grad(True)
+
+
 def test_a_frozen_encoder_embeds_the_pixel_cheetah_for_a_learner():
     """Frames of random CheetahRunPixels steps train the autoencoder; ``wrappers.Embed`` then
     gives the env a ``latent`` observation (3 unit vectors) in place of its pixels, and the

@@ -78,6 +78,9 @@ class DDPGConfig:
     # to the slowest env's end, and on a CPU planning one env at a time is faster
     # (benchmarks/notes/ddpg_throughput.md)
     plan_batch: int = 0
+    # the plan's H steps as straight-line code rather than a loop (a loop step costs a host round trip
+    # on a GPU; longer compiles), see mjxrl.algos.latent.trajopt
+    plan_unroll: bool = False
     demo_episodes: int = 0
     demos_file: str = ""
 

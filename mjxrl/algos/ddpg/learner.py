@@ -130,7 +130,7 @@ def make(config: DDPGConfig, obs_spec: Any, action_size: int) -> learner_lib.Lea
             first, _ = trajopt.explore(lambda s: mu(state.actor, s), lambda s, a: q(state.critic, s, a, state.dynamics),
                                        lambda s, a: psi(state.dynamics, s, a), z, config.horizon, config.objective,
                                        reward=reward, iterations=config.lbfgs_iterations,
-                                       linesearch_steps=config.lbfgs_linesearch_steps)
+                                       linesearch_steps=config.lbfgs_linesearch_steps, unrolled=config.plan_unroll)
             return first
 
         flat = x.reshape(-1, obs_size)

@@ -14,6 +14,9 @@ Objectives (Eqs. 11-12), over the planned states ``z_t .. z_{t+H}`` and actions
 * ``"final_q"``: Q(z_{t+H}, a_{t+H}) alone.
 
 Everything is a pure function of a single env's latent state: ``vmap`` over envs.
+``unrolled=True`` writes the plan's H steps (and so their gradient) out as straight-line code
+instead of a loop: on a GPU every loop step is a round trip to the host, and an action's L-BFGS
+search runs the plan hundreds of times (``benchmarks/notes/ddpg_throughput.md``).
 """
 
 from __future__ import annotations
@@ -33,31 +36,31 @@ Actor = Callable[[jax.Array], jax.Array]  # z -> a in [-1, 1]
 Reward = Callable[[jax.Array], jax.Array]  # z -> r
 
 
-def unroll(dynamics: Dynamics, z0: jax.Array, actions: jax.Array) -> jax.Array:
+def unroll(dynamics: Dynamics, z0: jax.Array, actions: jax.Array, unrolled: bool = False) -> jax.Array:
     """The states ``z_t .. z_{t+H}`` reached by ``actions`` (H + 1, da) from ``z0``: (H + 1, dz)."""
 
     def step(z, a):
         return dynamics(z, a), z
 
-    return jax.lax.scan(step, z0, actions)[1]
+    return jax.lax.scan(step, z0, actions, unroll=unrolled or 1)[1]
 
 
-def actor_plan(actor: Actor, dynamics: Dynamics, z0: jax.Array, horizon: int) -> jax.Array:
+def actor_plan(actor: Actor, dynamics: Dynamics, z0: jax.Array, horizon: int, unrolled: bool = False) -> jax.Array:
     """The actor's own H + 1 actions along its own predicted trajectory (Alg. 1's initialisation)."""
 
     def step(z, _):
         a = actor(z)
         return dynamics(z, a), a
 
-    return jax.lax.scan(step, z0, None, length=horizon + 1)[1]
+    return jax.lax.scan(step, z0, None, length=horizon + 1, unroll=unrolled or 1)[1]
 
 
 def objective(name: str, critic: Critic, reward: Reward | None, dynamics: Dynamics, z0: jax.Array,
-              actions: jax.Array) -> jax.Array:
+              actions: jax.Array, unrolled: bool = False) -> jax.Array:
     """The objective ``name`` (module docstring) of an action sequence (H + 1, da) from ``z0``."""
     if name not in OBJECTIVES:
         raise ValueError(f"unknown objective {name!r}; valid: {', '.join(OBJECTIVES)}")
-    zs = unroll(dynamics, z0, actions)
+    zs = unroll(dynamics, z0, actions, unrolled)
     h = actions.shape[0] - 1
     w = 1.0 / max(h, 1)
     if name == "q":
@@ -96,11 +99,11 @@ def optimise(f: Callable[[jax.Array], jax.Array], actions0: jax.Array, iteration
 
 
 def explore(actor: Actor, critic: Critic, dynamics: Dynamics, z0: jax.Array, horizon: int, name: str = "q",
-            reward: Reward | None = None, iterations: int = 20,
-            linesearch_steps: int = 8) -> tuple[jax.Array, dict[str, jax.Array]]:
+            reward: Reward | None = None, iterations: int = 20, linesearch_steps: int = 8,
+            unrolled: bool = False) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Alg. 1 for one latent state: the first action of the optimised H-step plan, and
     ``{"objective_start", "objective_end"}`` (the plan's value before and after)."""
-    plan = actor_plan(actor, dynamics, z0, horizon)
-    f = lambda acts: objective(name, critic, reward, dynamics, z0, acts)  # noqa: E731
+    plan = actor_plan(actor, dynamics, z0, horizon, unrolled)
+    f = lambda acts: objective(name, critic, reward, dynamics, z0, acts, unrolled)  # noqa: E731
     best, end, start = optimise(f, plan, iterations, linesearch_steps=linesearch_steps)
     return best[0], {"objective_start": start, "objective_end": end}
