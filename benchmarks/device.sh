@@ -6,7 +6,7 @@
 # (experiments), and packed into $OUT/results.tgz when the call ends, even when a step failed or timed out:
 # a device call brings back files at most two folders below $OUT, and an experiment's results sit deeper.
 # Here: tar -xzf <files_at>/results.tgz -C benchmarks/results (benchmarks) or experiments/results (experiments).
-set -uo pipefail
+set -euo pipefail
 source benchmarks/device_env.sh
 export MJXRL_CACHE=${MJXRL_CACHE:-/tmp/mjxrl_cache}
 results=${MJXRL_DEVICE_RESULTS:-/tmp/mjxrl-results}
