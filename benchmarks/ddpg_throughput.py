@@ -168,8 +168,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--horizons", default="1,5,10", help="planning horizons of the exploration rows")
     p.add_argument("--linesearch-steps", default="8,20", help="line-search bounds of the exploration rows (optax: 20)")
     p.add_argument("--plan-batches", default="0,1", help="envs planned per vmap (0: all) in the exploration rows")
-    p.add_argument("--plan-unroll", default="0,1",
-                   help="exploration rows with the plan's steps as a loop (0) and written out (1), side by side")
+    p.add_argument("--plan-unroll", default="0",
+                   help="the plan's steps as a loop (0) or written out (1) in the exploration rows; 0,1: both")
     add_set_arguments(p, "ddpg", sections=("learner",))
     args = p.parse_args(argv)
     args.out = output_path(args, "ddpg_throughput")
