@@ -107,20 +107,24 @@ def test_lbfgs_finds_a_quadratics_optimum_through_the_same_code_path():
     assert np.all(np.asarray(best) <= 1.0) and np.all(np.asarray(best) > 0.99)
 
 
-def test_exploration_improves_the_q_objective_over_the_actors_plan():
-    """A random critic and dynamics (MLPs) and a random actor: for each of 8 latent states
-    (vmapped) the optimised plan scores at least the actor's own plan under f_Q, mostly more."""
-    key = jax.random.PRNGKey(0)
+def _random_planning_models(key, num_states):
+    """A random actor, critic and dynamics model (small MLPs, 4-d latent, 2-d action) and
+    ``num_states`` random latent states to plan from."""
     k1, k2, k3, k4 = jax.random.split(key, 4)
     critic_net, actor_net = nets.MLP((32, 32), 1, "relu"), nets.MLP((32,), 2, "relu")
     dyn = models.Dynamics(latent_size=4, hidden=(32, 32))
-    pc = critic_net.init(k1, jnp.zeros((1, 6)))
-    pa = actor_net.init(k2, jnp.zeros((1, 4)))
+    pc, pa = critic_net.init(k1, jnp.zeros((1, 6))), actor_net.init(k2, jnp.zeros((1, 4)))
     pd = dyn.init(k3, jnp.zeros((1, 4)), jnp.zeros((1, 2)))
-    critic = lambda z, a: critic_net.apply(pc, jnp.concatenate([z, a]))[0]  # noqa: E731
     actor = lambda z: jnp.tanh(actor_net.apply(pa, z))  # noqa: E731
+    critic = lambda z, a: critic_net.apply(pc, jnp.concatenate([z, a]))[0]  # noqa: E731
     dynamics = lambda z, a: models.predict(dyn, pd, z, a)  # noqa: E731
-    zs = jax.random.normal(k4, (8, 4))
+    return actor, critic, dynamics, jax.random.normal(k4, (num_states, 4))
+
+
+def test_exploration_improves_the_q_objective_over_the_actors_plan():
+    """A random critic and dynamics (MLPs) and a random actor: for each of 8 latent states
+    (vmapped) the optimised plan scores at least the actor's own plan under f_Q, mostly more."""
+    actor, critic, dynamics, zs = _random_planning_models(jax.random.PRNGKey(0), 8)
     for name in ("q", "final_q", "r+q"):
         first, info = jax.jit(jax.vmap(lambda z: trajopt.explore(actor, critic, dynamics, z, 5, name,
                                                                   reward=lambda z: -jnp.sum(z * z))))(zs)
@@ -135,15 +139,7 @@ def test_an_unrolled_plan_searches_as_the_looped_one():
     """``unrolled=True`` (the plan's steps written out, a GPU's speed option) is the same
     computation: the same first actions and objective values from the same states, to float32
     rounding."""
-    k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(3), 4)
-    critic_net, actor_net = nets.MLP((32, 32), 1, "relu"), nets.MLP((32,), 2, "relu")
-    dyn = models.Dynamics(latent_size=4, hidden=(32, 32))
-    pc, pa = critic_net.init(k1, jnp.zeros((1, 6))), actor_net.init(k2, jnp.zeros((1, 4)))
-    pd = dyn.init(k3, jnp.zeros((1, 4)), jnp.zeros((1, 2)))
-    critic = lambda z, a: critic_net.apply(pc, jnp.concatenate([z, a]))[0]  # noqa: E731
-    actor = lambda z: jnp.tanh(actor_net.apply(pa, z))  # noqa: E731
-    dynamics = lambda z, a: models.predict(dyn, pd, z, a)  # noqa: E731
-    zs = jax.random.normal(k4, (4, 4))
+    actor, critic, dynamics, zs = _random_planning_models(jax.random.PRNGKey(3), 4)
     plan = lambda unrolled: jax.jit(jax.vmap(lambda z: trajopt.explore(  # noqa: E731
         actor, critic, dynamics, z, 4, "q", iterations=5, unrolled=unrolled)))(zs)
     (a_loop, i_loop), (a_flat, i_flat) = plan(False), plan(True)

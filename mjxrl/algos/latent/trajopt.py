@@ -42,7 +42,7 @@ def unroll(dynamics: Dynamics, z0: jax.Array, actions: jax.Array, unrolled: bool
     def step(z, a):
         return dynamics(z, a), z
 
-    return jax.lax.scan(step, z0, actions, unroll=unrolled or 1)[1]
+    return jax.lax.scan(step, z0, actions, unroll=unrolled)[1]
 
 
 def actor_plan(actor: Actor, dynamics: Dynamics, z0: jax.Array, horizon: int, unrolled: bool = False) -> jax.Array:
@@ -52,7 +52,7 @@ def actor_plan(actor: Actor, dynamics: Dynamics, z0: jax.Array, horizon: int, un
         a = actor(z)
         return dynamics(z, a), a
 
-    return jax.lax.scan(step, z0, None, length=horizon + 1, unroll=unrolled or 1)[1]
+    return jax.lax.scan(step, z0, None, length=horizon + 1, unroll=unrolled)[1]
 
 
 def objective(name: str, critic: Critic, reward: Reward | None, dynamics: Dynamics, z0: jax.Array,
